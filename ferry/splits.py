@@ -1,0 +1,99 @@
+"""From a FER2013 source to the arrays a stage trains on: Training minus a stratified validation slice, PublicTest
+as the test split, optional drops from the audit, every image resized once by the preprocessing contract."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ferry import audit
+from ferry.data import SPLITS, FerData, load, resolve_data_dir, stratified_holdout
+from ferry_robot.preprocess import Preprocess
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    source: str = ""  # FER2013 folder or CSV; "" = $FER2013_DIR, else the embedded default
+    val_fraction: float = 0.1  # stratified slice of Training used for model selection
+    drop_leaked: bool = True  # drop Training images whose pixels occur in PublicTest/PrivateTest
+    drop_blank: bool = True  # drop near-constant Training images
+    drop_conflicts: bool = False  # drop Training images in duplicate groups with conflicting labels
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.val_fraction < 0.5:
+            raise ValueError(f"DataConfig: val_fraction must be in [0, 0.5), got {self.val_fraction}")
+
+
+@dataclass
+class Prepared:
+    train_x: np.ndarray
+    train_y: np.ndarray
+    val_x: np.ndarray
+    val_y: np.ndarray
+    test_x: np.ndarray
+    test_y: np.ndarray
+    test_keys: np.ndarray
+    content_hash: str
+    source: str
+    embedded: bool
+    dropped: dict[str, int]
+
+
+def resolve_source(cfg: DataConfig) -> tuple[Path, bool]:
+    """(dataset path, is_embedded_default). Says loudly when it falls back to the embedded default."""
+    p = resolve_data_dir(cfg.source or None)
+    if p is not None:
+        return p, False
+    from ferry import synthetic
+
+    return synthetic.ensure_default(), True
+
+
+def resize_all(images: np.ndarray, pre: Preprocess) -> np.ndarray:
+    if images.shape[1:] == tuple(pre.size):
+        return images
+    return np.stack([pre.resize(im) for im in images]) if len(images) else np.zeros((0, *pre.size), np.uint8)
+
+
+def prepare(cfg: DataConfig, pre: Preprocess, data: FerData | None = None) -> Prepared:
+    embedded = False
+    if data is None:
+        src, embedded = resolve_source(cfg)
+        data = load(src)
+    train_mask = data.splits == SPLITS.index("Training")
+    drop = np.zeros(len(data), bool)
+    dropped = {}
+    groups = audit.pixel_groups(data) if (cfg.drop_leaked or cfg.drop_conflicts) else []
+    if cfg.drop_leaked:
+        idx = audit.leaked_training(data, groups)
+        drop[idx] = True
+        dropped["leaked"] = int(idx.size)
+    if cfg.drop_blank:
+        idx = audit.blank_images(data)
+        idx = idx[train_mask[idx]]
+        drop[idx] = True
+        dropped["blank"] = int(idx.size)
+    if cfg.drop_conflicts:
+        idx = audit.conflicting(data, groups)
+        idx = idx[train_mask[idx]]
+        drop[idx] = True
+        dropped["conflicts"] = int(idx.size)
+    train = data.subset(train_mask & ~drop)
+    test = data.split("PublicTest")
+    if len(test) == 0:
+        raise ValueError(f"{data.source}: no PublicTest images (test/<class>/PublicTest_*.jpg); cannot evaluate")
+    val_mask = stratified_holdout(train.labels, cfg.val_fraction, cfg.seed)
+    log.info("data: %s: train %d, val %d, test %d; dropped %s", data.source, int((~val_mask).sum()),
+             int(val_mask.sum()), len(test), dropped)
+    return Prepared(
+        train_x=resize_all(train.images[~val_mask], pre), train_y=train.labels[~val_mask],
+        val_x=resize_all(train.images[val_mask], pre), val_y=train.labels[val_mask],
+        test_x=resize_all(test.images, pre), test_y=test.labels, test_keys=test.keys,
+        content_hash=data.content_hash, source=data.source, embedded=embedded, dropped=dropped,
+    )

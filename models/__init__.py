@@ -1,0 +1,1 @@
+"""What a model is: the Artifact record, the model registry, checkpoint IO."""

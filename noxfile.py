@@ -1,0 +1,62 @@
+"""ferry's sessions. Every torch session shares one environment (.venv), installed once and refreshed when
+pyproject.toml changes, so a fresh machine installs torch once. Arguments after ``--`` go to the stage."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from pathlib import Path
+
+import nox
+
+ROOT = Path(__file__).parent
+ENV = ROOT / ".venv"
+PY = ENV / "bin" / "python"
+nox.options.sessions = ["tests"]
+nox.options.default_venv_backend = "none"
+DEBIAN_DIST = Path("/usr/lib/python3/dist-packages")
+
+
+def _env(session: nox.Session) -> str:
+    """Create/refresh the shared environment; returns its python."""
+    stamp = ENV / ".ferry-stamp"
+    want = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
+    if not PY.exists():
+        session.run(sys.executable, "-m", "venv", str(ENV), external=True)
+    if not stamp.exists() or stamp.read_text() != want:
+        session.run(str(PY), "-m", "pip", "install", "-q", "--upgrade", "pip", external=True)
+        session.run(str(PY), "-m", "pip", "install", "-q", "-e", ".", "--group", "dev", external=True)
+        stamp.write_text(want)
+    if (DEBIAN_DIST / "rospy").is_dir():  # Debian's ROS 1, appended after the venv's own packages
+        site = next((ENV / "lib").glob("python3*/site-packages"))
+        (site / "debian-ros.pth").write_text(str(DEBIAN_DIST) + "\n")
+    return str(PY)
+
+
+def _stage(session: nox.Session, module: str, *defaults: str) -> None:
+    session.run(_env(session), "-m", module, *defaults, *session.posargs, external=True)
+
+
+@nox.session(python=False)
+def tests(session: nox.Session) -> None:
+    """Run the fast test suite (add -m slow for the end-to-end tests)."""
+    session.run(_env(session), "-m", "pytest", *session.posargs, external=True, env={"PYTHONHASHSEED": "0"})
+
+
+@nox.session(python=False)
+def audit(session: nox.Session) -> None:
+    """Audit a FER2013 copy: duplicates, leakage, label conflicts, blank images."""
+    _stage(session, "ferry.audit")
+
+
+@nox.session(python=False)
+def evaluate(session: nox.Session) -> None:
+    """Evaluate an artifact on DIR/test: accuracy with Wilson CIs, per-class recall, confusion (JSON last line)."""
+    _stage(session, "ferry.evaluate")
+
+
+@nox.session(python=False)
+def teacher(session: nox.Session) -> None:
+    """Train a teacher from a recipe (resumable)."""
+    _stage(session, "optimize.teacher")

@@ -1,0 +1,1 @@
+"""Torch-side stages: teacher training, knowledge distillation, structured pruning."""

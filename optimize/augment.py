@@ -1,0 +1,112 @@
+"""Batch augmentation with explicit per-sample parameters (so teacher logits can be cached per augmentation).
+
+The parameters of sample i in epoch e are a row of :func:`sample_params` drawn from a generator seeded by
+(seed, e); :func:`apply` is a pure function of (uint8 images, parameters). The same row therefore reproduces the
+same augmented face for the teacher (when its logits are cached) and for the student (when they are used).
+
+The paper's recipe: rotation, shift, zoom, horizontal flip, brightness/contrast, random erasing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+
+# columns of a parameter row
+ANGLE, TX, TY, SCALE, FLIP, BRIGHT, CONTRAST, EX, EY, EW, EH, EFILL = range(12)
+N_PARAMS = 12
+
+
+@dataclass(frozen=True)
+class AugConfig:
+    rotation: float = 10.0  # degrees, uniform in ±rotation
+    shift: float = 0.1  # fraction of the side, uniform in ±shift
+    zoom: float = 0.1  # scale uniform in [1 - zoom, 1 + zoom]
+    flip: bool = True  # horizontal flip with p = 0.5
+    brightness: float = 0.2  # additive, fraction of 255, uniform in ±brightness
+    contrast: float = 0.2  # multiplicative around the image mean, uniform in [1 - c, 1 + c]
+    erase_p: float = 0.25  # probability of random erasing
+    erase_area: tuple[float, float] = (0.02, 0.12)  # erased fraction of the area
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        errs = []
+        for k in ("rotation", "shift", "zoom", "brightness", "contrast"):
+            if getattr(self, k) < 0:
+                errs.append(f"{k} must be >= 0, got {getattr(self, k)}")
+        if not 0 <= self.erase_p <= 1:
+            errs.append(f"erase_p must be in [0, 1], got {self.erase_p}")
+        lo, hi = self.erase_area
+        if not 0 < lo <= hi < 1:
+            errs.append(f"erase_area must satisfy 0 < lo <= hi < 1, got {self.erase_area}")
+        if self.zoom >= 1:
+            errs.append(f"zoom must be < 1, got {self.zoom}")
+        if errs:
+            raise ValueError("AugConfig: " + "; ".join(errs))
+        object.__setattr__(self, "erase_area", tuple(float(v) for v in self.erase_area))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def epoch_generator(seed: int, epoch: int) -> torch.Generator:
+    return torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
+
+
+def sample_params(n: int, cfg: AugConfig, gen: torch.Generator) -> torch.Tensor:
+    """(n, N_PARAMS) float32 parameter rows; identity rows when augmentation is disabled."""
+    u = torch.rand(n, N_PARAMS, generator=gen)
+    p = torch.zeros(n, N_PARAMS)
+    p[:, SCALE] = 1.0
+    p[:, CONTRAST] = 1.0
+    if not cfg.enabled:
+        return p
+    p[:, ANGLE] = (u[:, ANGLE] * 2 - 1) * cfg.rotation
+    p[:, TX] = (u[:, TX] * 2 - 1) * cfg.shift
+    p[:, TY] = (u[:, TY] * 2 - 1) * cfg.shift
+    p[:, SCALE] = 1 + (u[:, SCALE] * 2 - 1) * cfg.zoom
+    p[:, FLIP] = (u[:, FLIP] < 0.5).float() if cfg.flip else 0.0
+    p[:, BRIGHT] = (u[:, BRIGHT] * 2 - 1) * cfg.brightness * 255.0
+    p[:, CONTRAST] = 1 + (u[:, CONTRAST] * 2 - 1) * cfg.contrast
+    erase = u[:, EFILL] < cfg.erase_p
+    area = cfg.erase_area[0] + torch.rand(n, generator=gen) * (cfg.erase_area[1] - cfg.erase_area[0])
+    aspect = torch.exp((torch.rand(n, generator=gen) * 2 - 1) * math.log(2.0))
+    ew = torch.sqrt(area * aspect).clamp(max=0.9)
+    eh = torch.sqrt(area / aspect).clamp(max=0.9)
+    p[:, EW] = torch.where(erase, ew, torch.zeros_like(ew))
+    p[:, EH] = torch.where(erase, eh, torch.zeros_like(eh))
+    p[:, EX] = u[:, EX] * (1 - p[:, EW])
+    p[:, EY] = u[:, EY] * (1 - p[:, EH])
+    p[:, EFILL] = torch.rand(n, generator=gen) * 255.0
+    return p
+
+
+def apply(images: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+    """uint8 (N, H, W) and (N, N_PARAMS) -> float32 (N, 1, H, W) pixels in [0, 255] (before normalisation)."""
+    x = images.float().unsqueeze(1)
+    n, _, h, w = x.shape
+    p = params.to(x.dtype)
+    identity = bool(torch.all(p[:, ANGLE] == 0) and torch.all(p[:, SCALE] == 1) and torch.all(p[:, TX] == 0)
+                    and torch.all(p[:, TY] == 0) and torch.all(p[:, FLIP] == 0))
+    if not identity:
+        a = torch.deg2rad(p[:, ANGLE])
+        s = p[:, SCALE]
+        flip = 1 - 2 * p[:, FLIP]
+        cos, sin = torch.cos(a) / s, torch.sin(a) / s
+        theta = torch.stack([torch.stack([cos * flip, -sin, -2 * p[:, TX]], 1),
+                             torch.stack([sin * flip, cos, -2 * p[:, TY]], 1)], 1)
+        grid = F.affine_grid(theta, (n, 1, h, w), align_corners=False)
+        x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * p[:, CONTRAST].view(n, 1, 1, 1) + mean + p[:, BRIGHT].view(n, 1, 1, 1)
+    if torch.any(p[:, EW] > 0):
+        ys = (torch.arange(h, dtype=x.dtype) + 0.5) / h
+        xs = (torch.arange(w, dtype=x.dtype) + 0.5) / w
+        iny = (ys.view(1, h) >= p[:, EY:EY + 1]) & (ys.view(1, h) < p[:, EY:EY + 1] + p[:, EH:EH + 1])
+        inx = (xs.view(1, w) >= p[:, EX:EX + 1]) & (xs.view(1, w) < p[:, EX:EX + 1] + p[:, EW:EW + 1])
+        box = (iny.unsqueeze(2) & inx.unsqueeze(1)).unsqueeze(1)
+        x = torch.where(box, p[:, EFILL].view(n, 1, 1, 1), x)
+    return x.clamp_(0, 255)

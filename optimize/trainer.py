@@ -1,0 +1,308 @@
+"""The training loop shared by the teacher and distillation stages.
+
+Reads top to bottom: per epoch, a seeded permutation and seeded augmentation parameters (so an epoch is
+reproducible from (seed, epoch) alone), a loss over the batch, an evaluation on the validation slice, an atomic
+checkpoint of everything needed to resume (model, optimizer, schedule, RNG, history) and the best model so far.
+A kill -9 loses at most the epoch in flight. With ``torchrun`` (gloo on CPU) each rank trains on its shard and
+gradients are averaged by DistributedDataParallel; rank 0 evaluates and writes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import save_file
+from torch import nn
+from tqdm import tqdm
+
+from ferry.io import atomic_path
+from ferry_robot.preprocess import Preprocess
+from optimize import augment
+
+log = logging.getLogger(__name__)
+
+# A loss takes (logits, labels, sample indices, epoch, augmentation params) and returns a scalar.
+LossFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor], torch.Tensor]
+ParamsFn = Callable[[int], torch.Tensor]  # epoch -> (N, N_PARAMS) augmentation rows for the whole train set
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    epochs: int = 30
+    batch_size: int = 128
+    optimizer: str = "adamw"  # "adam" (the paper) | "adamw"
+    lr: float = 2e-3
+    weight_decay: float = 5e-4
+    schedule: str = "cosine"  # "cosine" (with linear warm-up) | "plateau" (ReduceLROnPlateau, the paper)
+    warmup_epochs: float = 1.0
+    plateau_factor: float = 0.5
+    plateau_patience: int = 3
+    patience: int = 10  # early stopping: epochs without a better validation accuracy
+    label_smoothing: float = 0.0
+    bf16: bool = False  # autocast to bfloat16 on CPU (helps only where the CPU has bf16 units)
+    threads: int = 0  # torch intra-op threads; 0 = leave torch's default
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        errs = []
+        if self.epochs < 1:
+            errs.append(f"epochs must be >= 1, got {self.epochs}")
+        if self.batch_size < 1:
+            errs.append(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.optimizer not in ("adam", "adamw"):
+            errs.append(f"optimizer must be 'adam' or 'adamw', got {self.optimizer!r}")
+        if self.schedule not in ("cosine", "plateau"):
+            errs.append(f"schedule must be 'cosine' or 'plateau', got {self.schedule!r}")
+        if not self.lr > 0:
+            errs.append(f"lr must be > 0, got {self.lr}")
+        if not 0 <= self.label_smoothing < 1:
+            errs.append(f"label_smoothing must be in [0, 1), got {self.label_smoothing}")
+        if errs:
+            raise ValueError("LoopConfig: " + "; ".join(errs))
+
+
+@dataclass
+class TrainState:
+    epoch: int = 0  # epochs completed
+    step: int = 0
+    best_acc: float = -1.0
+    best_epoch: int = -1
+    lr_scale: float = 1.0  # plateau schedule's multiplier
+    bad_epochs: int = 0  # plateau schedule's counter
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def _rank() -> int:
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+
+
+def _world() -> int:
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
+def init_distributed() -> None:
+    """Join the process group when launched by torchrun (gloo: CPU)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("gloo")
+
+
+def to_input(pixels: torch.Tensor, pre: Preprocess) -> torch.Tensor:
+    """Float pixels (N, 1, h, w) in [0, 255] -> model input per the contract (same formula as Preprocess.normalize)."""
+    x = pixels * pre.scale
+    if pre.channels == 3:
+        x = x.expand(-1, 3, -1, -1)
+    mean = torch.tensor(pre._per_channel(pre.mean))
+    std = torch.tensor(pre._per_channel(pre.std))
+    return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
+
+
+@torch.no_grad()
+def predict_logits(model: nn.Module, images: np.ndarray, pre: Preprocess, batch_size: int = 256,
+                   progress: bool = False, desc: str = "eval") -> np.ndarray:
+    """Logits for uint8 images already at the contract's size, through the numpy contract (no augmentation)."""
+    model.eval()
+    out = []
+    for i in tqdm(range(0, len(images), batch_size), desc=desc, disable=not progress, leave=False, unit="batch"):
+        x = torch.from_numpy(pre.normalize(images[i:i + batch_size]))
+        out.append(model(x.contiguous(memory_format=torch.channels_last)).float())
+    return torch.cat(out).numpy() if out else np.zeros((0, 7), np.float32)
+
+
+def _lr_at(cfg: LoopConfig, state: TrainState, step: int, steps_per_epoch: int) -> float:
+    if cfg.schedule == "plateau":
+        warm = cfg.warmup_epochs * steps_per_epoch
+        return cfg.lr * state.lr_scale * (min(1.0, (step + 1) / warm) if warm > 0 else 1.0)
+    total = cfg.epochs * steps_per_epoch
+    warm = cfg.warmup_epochs * steps_per_epoch
+    if step < warm:
+        return cfg.lr * (step + 1) / warm
+    t = (step - warm) / max(1, total - warm)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+
+
+# -------------------------------------------------------------------------------------------- checkpoint (resume)
+def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, Any] = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"opt.{pid}.{k}"] = v.detach().contiguous().cpu()
+            else:
+                scalars[f"{pid}.{k}"] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _unflatten_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    state: dict[int, dict[str, Any]] = {}
+    for key, v in tensors.items():
+        _, pid, k = key.split(".", 2)
+        state.setdefault(int(pid), {})[k] = v
+    for key, v in meta["scalars"].items():
+        pid, k = key.split(".", 1)
+        state.setdefault(int(pid), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def save_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer, state: TrainState,
+                extra: dict[str, Any]) -> None:
+    tensors = {f"model.{k}": v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    opt_t, opt_meta = _flatten_optimizer(opt)
+    tensors.update(opt_t)
+    tensors["rng.torch"] = torch.get_rng_state()
+    meta = {"state": state.__dict__, "optimizer": opt_meta, "extra": extra}
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"ferry_resume": json.dumps(meta)})
+
+
+def load_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer) -> tuple[TrainState, dict[str, Any]]:
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads(f.metadata()["ferry_resume"])
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    _unflatten_optimizer(opt, {k: v for k, v in tensors.items() if k.startswith("opt.")}, meta["optimizer"])
+    torch.set_rng_state(tensors["rng.torch"])
+    return TrainState(**meta["state"]), meta["extra"]
+
+
+# -------------------------------------------------------------------------------------------------------- the loop
+def fit(
+    model: nn.Module,
+    train_images: np.ndarray,
+    train_labels: np.ndarray,
+    val_images: np.ndarray,
+    val_labels: np.ndarray,
+    pre: Preprocess,
+    cfg: LoopConfig,
+    aug_cfg: augment.AugConfig,
+    work_dir: Path,
+    *,
+    loss_fn: LossFn | None = None,
+    params_fn: ParamsFn | None = None,
+    on_best: Callable[[nn.Module, TrainState], None] | None = None,
+    fingerprint: dict[str, Any] | None = None,
+    desc: str = "train",
+    max_epochs_this_run: int | None = None,
+) -> TrainState:
+    """Train ``model`` in place; resumes from ``work_dir/resume.safetensors`` if it exists and matches.
+
+    ``fingerprint`` (config, data hash) is stored in the resume file; a resume file with another fingerprint is an
+    error, so a changed recipe never silently continues an old run. ``on_best`` is called (rank 0) whenever the
+    validation accuracy improves; the model is left with the *last* epoch's weights.
+    """
+    init_distributed()
+    rank, world = _rank(), _world()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    work_dir = Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    resume_path = work_dir / "resume.safetensors"
+    fingerprint = json.loads(json.dumps(fingerprint or {}))
+    torch.manual_seed(cfg.seed)
+
+    model = model.to(memory_format=torch.channels_last)
+    decay = [p for n, p in model.named_parameters() if p.ndim > 1]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    opt = (torch.optim.AdamW(groups, lr=cfg.lr) if cfg.optimizer == "adamw"
+           else torch.optim.Adam(groups, lr=cfg.lr))
+    state = TrainState()
+    if resume_path.exists():
+        state, extra = load_resume(resume_path, model, opt)
+        if extra.get("fingerprint") != fingerprint:
+            raise RuntimeError(f"{resume_path} belongs to another run (config or data differ); delete {work_dir} "
+                               f"or pick another out_dir to start afresh")
+        log.info("%s: resumed from %s at epoch %d (best %.4f @ %d)", desc, resume_path, state.epoch,
+                 state.best_acc, state.best_epoch)
+    net: nn.Module = model
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(model)
+
+    n = len(train_labels)
+    images_t = torch.from_numpy(np.ascontiguousarray(train_images))
+    labels_t = torch.from_numpy(np.asarray(train_labels, np.int64))
+    steps_per_epoch = math.ceil(n / (cfg.batch_size * world))
+    loss_fn = loss_fn or (lambda logits, y, idx, ep, prm: F.cross_entropy(logits, y,
+                                                                             label_smoothing=cfg.label_smoothing))
+    stop_at = cfg.epochs if max_epochs_this_run is None else min(cfg.epochs, state.epoch + max_epochs_this_run)
+
+    while state.epoch < stop_at:
+        if state.best_epoch >= 0 and state.epoch - state.best_epoch > cfg.patience:
+            log.info("%s: early stop at epoch %d, no better val_acc for %d epochs (best %.4f @ %d)", desc,
+                     state.epoch, cfg.patience, state.best_acc, state.best_epoch)
+            break
+        epoch = state.epoch
+        gen = augment.epoch_generator(cfg.seed, epoch)
+        order = torch.randperm(n, generator=gen)
+        params = params_fn(epoch) if params_fn else augment.sample_params(n, aug_cfg, gen)
+        shard = order[rank::world]
+        net.train()
+        t0, seen, loss_sum, correct = time.time(), 0, 0.0, 0
+        bar = tqdm(range(steps_per_epoch), desc=f"{desc} {epoch + 1}/{cfg.epochs}", unit="step",
+                   disable=rank != 0, leave=False)
+        for i in bar:
+            idx = shard[i * cfg.batch_size:(i + 1) * cfg.batch_size]
+            if idx.numel() == 0:
+                continue
+            lr = _lr_at(cfg, state, state.step, steps_per_epoch)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            x = to_input(augment.apply(images_t[idx], params[idx]), pre)
+            y = labels_t[idx]
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                logits = net(x)
+            loss = loss_fn(logits.float(), y, idx, epoch, params[idx])
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"{desc}: loss became {loss.item()} at epoch {epoch + 1} step {i}; "
+                                         f"lower lr (now {lr:.2e}) or disable bf16")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            state.step += 1
+            seen += idx.numel()
+            loss_sum += loss.item() * idx.numel()
+            correct += int((logits.argmax(1) == y).sum())
+            bar.set_postfix(loss=f"{loss_sum / seen:.3f}", acc=f"{correct / seen:.3f}",
+                            ips=f"{seen * world / (time.time() - t0):.0f}", lr=f"{lr:.1e}")
+        bar.close()
+        train_time = time.time() - t0
+        state.epoch += 1
+        if rank == 0:
+            val_logits = predict_logits(model, val_images, pre)
+            val_acc = float((val_logits.argmax(1) == val_labels).mean()) if len(val_labels) else 0.0
+            row = {"epoch": state.epoch, "train_loss": loss_sum / max(seen, 1), "train_acc": correct / max(seen, 1),
+                   "val_acc": val_acc, "lr": lr, "epoch_s": train_time, "img_per_s": seen * world / train_time}
+            state.history.append(row)
+            improved = val_acc > state.best_acc
+            if improved:
+                state.best_acc, state.best_epoch = val_acc, state.epoch
+                state.bad_epochs = 0
+            else:
+                state.bad_epochs += 1
+                if cfg.schedule == "plateau" and state.bad_epochs >= cfg.plateau_patience:
+                    state.lr_scale *= cfg.plateau_factor
+                    state.bad_epochs = 0
+            if improved and on_best is not None:
+                on_best(model, state)
+            save_resume(resume_path, model, opt, state, {"fingerprint": fingerprint})
+            log.info("%s epoch %d/%d: loss %.4f train_acc %.4f val_acc %.4f (best %.4f @ %d) %.0f img/s %.0fs",
+                     desc, state.epoch, cfg.epochs, row["train_loss"], row["train_acc"], val_acc, state.best_acc,
+                     state.best_epoch, row["img_per_s"], train_time)
+        if world > 1:  # share rank 0's bookkeeping so every rank stops together
+            box = [state.__dict__ if rank == 0 else None]
+            dist.broadcast_object_list(box, src=0)
+            state = TrainState(**box[0])
+    return state

@@ -1,0 +1,1 @@
+"""Robot resource profiles, measurements, statistics, the release gate and reports."""

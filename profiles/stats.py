@@ -1,0 +1,115 @@
+"""Accuracy statistics: binomial confidence intervals and the paired McNemar test.
+
+z95 = 1.96 and z98 = 2.33 as in the paper (two-sided); Wilson is the default interval, the normal approximation
+(the paper's ``p ± z·sqrt(p(1-p)/n)``) is reported beside it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats as _st
+
+Z95 = 1.96
+Z98 = 2.33
+
+
+def wilson_ci(k: int, n: int, z: float = Z98) -> tuple[float, float]:
+    """Wilson score interval for k successes out of n."""
+    if n <= 0:
+        raise ValueError(f"n must be > 0, got {n}")
+    if not 0 <= k <= n:
+        raise ValueError(f"k must be in [0, n={n}], got {k}")
+    p = k / n
+    z2 = z * z
+    den = 1 + z2 / n
+    centre = (p + z2 / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def normal_ci(k: int, n: int, z: float = Z98) -> tuple[float, float]:
+    """Normal-approximation (Wald) interval p ± z·sqrt(p(1-p)/n), clipped to [0, 1]."""
+    if n <= 0:
+        raise ValueError(f"n must be > 0, got {n}")
+    p = k / n
+    half = z * math.sqrt(p * (1 - p) / n)
+    return max(0.0, p - half), min(1.0, p + half)
+
+
+def accuracy_summary(correct: np.ndarray) -> dict[str, float | int]:
+    """n, accuracy and its Wilson/normal CIs at 95 % and 98 % from a boolean vector."""
+    correct = np.asarray(correct, dtype=bool)
+    n, k = int(correct.size), int(correct.sum())
+    w95, w98 = wilson_ci(k, n, Z95), wilson_ci(k, n, Z98)
+    n95, n98 = normal_ci(k, n, Z95), normal_ci(k, n, Z98)
+    return {
+        "n": n,
+        "correct": k,
+        "accuracy": k / n,
+        "ci95_low": w95[0], "ci95_high": w95[1],
+        "ci98_low": w98[0], "ci98_high": w98[1],
+        "normal_ci95_low": n95[0], "normal_ci95_high": n95[1],
+        "normal_ci98_low": n98[0], "normal_ci98_high": n98[1],
+    }
+
+
+def confusion_matrix(y_true: np.ndarray, y_pred: np.ndarray, num_classes: int) -> np.ndarray:
+    """Rows = true class, columns = predicted class."""
+    cm = np.zeros((num_classes, num_classes), dtype=np.int64)
+    np.add.at(cm, (np.asarray(y_true), np.asarray(y_pred)), 1)
+    return cm
+
+
+def per_class_recall(cm: np.ndarray) -> np.ndarray:
+    support = cm.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(support > 0, np.diag(cm) / np.maximum(support, 1), np.nan)
+
+
+def macro_f1(cm: np.ndarray) -> float:
+    tp = np.diag(cm).astype(float)
+    prec = tp / np.maximum(cm.sum(axis=0), 1)
+    rec = tp / np.maximum(cm.sum(axis=1), 1)
+    f1 = np.where(prec + rec > 0, 2 * prec * rec / np.maximum(prec + rec, 1e-12), 0.0)
+    return float(f1.mean())
+
+
+@dataclass(frozen=True)
+class PairedTest:
+    n: int
+    b: int  # model A right, model B wrong
+    c: int  # model A wrong, model B right
+    diff: float  # acc(B) - acc(A)
+    diff_ci95: tuple[float, float]
+    diff_ci98: tuple[float, float]
+    p_value: float  # exact two-sided McNemar (binomial on the b + c discordant pairs)
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {
+            "n": self.n, "a_only": self.b, "b_only": self.c, "diff": self.diff,
+            "diff_ci95_low": self.diff_ci95[0], "diff_ci95_high": self.diff_ci95[1],
+            "diff_ci98_low": self.diff_ci98[0], "diff_ci98_high": self.diff_ci98[1],
+            "mcnemar_p": self.p_value,
+        }
+
+
+def paired_test(correct_a: np.ndarray, correct_b: np.ndarray) -> PairedTest:
+    """Paired comparison of two classifiers on the same n items (A = reference, B = candidate).
+
+    The difference CI is the Wald interval for paired proportions: var = (b + c - (b - c)^2 / n) / n^2.
+    """
+    a = np.asarray(correct_a, dtype=bool)
+    b_ = np.asarray(correct_b, dtype=bool)
+    if a.shape != b_.shape:
+        raise ValueError(f"paired test needs equal-length vectors, got {a.shape} and {b_.shape}")
+    n = int(a.size)
+    b = int(np.sum(a & ~b_))
+    c = int(np.sum(~a & b_))
+    diff = (c - b) / n
+    var = max((b + c) - (b - c) ** 2 / n, 0.0) / (n * n)
+    se = math.sqrt(var)
+    p = 1.0 if b + c == 0 else float(_st.binomtest(min(b, c), b + c, 0.5, alternative="two-sided").pvalue)
+    return PairedTest(n, b, c, diff, (diff - Z95 * se, diff + Z95 * se), (diff - Z98 * se, diff + Z98 * se), p)
