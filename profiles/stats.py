@@ -113,3 +113,33 @@ def paired_test(correct_a: np.ndarray, correct_b: np.ndarray) -> PairedTest:
     se = math.sqrt(var)
     p = 1.0 if b + c == 0 else float(_st.binomtest(min(b, c), b + c, 0.5, alternative="two-sided").pvalue)
     return PairedTest(n, b, c, diff, (diff - Z95 * se, diff + Z95 * se), (diff - Z98 * se, diff + Z98 * se), p)
+
+
+# ---------------------------------------------------------------------------------------------------------- added
+def per_class_recall_ci(cm: np.ndarray, z: float = Z98) -> list[dict[str, float | int]]:
+    """Per true class: n (support), recall and its Wilson interval at ``z`` (NaN bounds for an empty class)."""
+    cm = np.asarray(cm)
+    out = []
+    for i in range(cm.shape[0]):
+        n, k = int(cm[i].sum()), int(cm[i, i])
+        lo, hi = wilson_ci(k, n, z) if n > 0 else (float("nan"), float("nan"))
+        out.append({"n": n, "correct": k, "recall": k / n if n else float("nan"), "ci_low": lo, "ci_high": hi})
+    return out
+
+
+def latency_summary(samples_ms: np.ndarray) -> dict[str, float | int]:
+    """Median, p95, p99, mean, min, max of timings (ms) and a distribution-free 95 % CI of the p95.
+
+    The p95's interval comes from ``scipy.stats.quantile_test`` (order statistics, exact binomial), so
+    ``p95_ci95_high / p95 - 1`` says whether the run count was enough for a stable p95.
+    """
+    x = np.asarray(samples_ms, dtype=float)
+    if x.size < 20:
+        raise ValueError(f"need >= 20 timings for a p95, got {x.size}")
+    p50, p95, p99 = (float(v) for v in np.percentile(x, [50, 95, 99]))
+    ci = _st.quantile_test(x, q=p95, p=0.95).confidence_interval(0.95)
+    lo = float(ci.low) if np.isfinite(ci.low) else float(x.min())
+    hi = float(ci.high) if np.isfinite(ci.high) else float(x.max())
+    return {"runs": int(x.size), "median_ms": p50, "p95_ms": p95, "p99_ms": p99, "mean_ms": float(x.mean()),
+            "min_ms": float(x.min()), "max_ms": float(x.max()), "p95_ci95_low_ms": lo, "p95_ci95_high_ms": hi,
+            "p95_rel_halfwidth": (hi - lo) / (2 * p95) if p95 > 0 else float("nan")}

@@ -1,0 +1,417 @@
+"""Robot runtime benchmark: end-to-end frame latency at 640x480 with 1, 2 and 4 faces on 2 cores, and the
+crop-policy accuracy comparison. Writes docs/bench/robot.md (and prints JSON on stdout).
+
+    nice -n 15 .venv/bin/python benchmarks/bench_robot.py [--model BUNDLE] [--crop-policy] [--screenshot PNG]
+
+Latency: frames are composed from real FER2013 test faces (``FER2013_DIR``) that the cascade finds, so every frame
+carries exactly 1, 2 or 4 detected faces; the process is pinned to 2 cores (os.sched_setaffinity), ONNX Runtime
+uses intra_op_num_threads=2 and OpenCV 2 threads. Each frame goes through the whole runtime (detect -> crop ->
+preprocess -> one classifier batch -> smoothing -> render); medians and p95 over ``--frames`` frames after
+``--warmup``. Peak RSS is the process's VmHWM (torch is never imported here).
+
+Without ``--model`` the committed release bundle (models/release/current) is used; when there is none a
+*timing-only* untrained CNN of student size is exported in a subprocess (torch) and every number is labelled so.
+
+Crop policy (``--crop-policy``, needs a trained model): faces are pasted 4 per frame, found by Haar and matched to
+their true boxes by IoU; for the faces Haar found, accuracy on the original 48x48 crops is compared (paired) with
+accuracy on the crops the runtime takes from the Haar box under each margin / vertical shift.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+from ferry_robot import LABELS  # noqa: E402
+from ferry_robot.bundle import load_bundle  # noqa: E402
+from ferry_robot.compose import compose_frame, fer_dir, load_faces  # noqa: E402
+from ferry_robot.crop import CropPolicy  # noqa: E402
+from ferry_robot.detect import DetectConfig, FaceDetector, iou  # noqa: E402
+from ferry_robot.pipeline import Pipeline  # noqa: E402
+
+TIMING_MODEL = r'''
+import sys, torch, hashlib, json, os
+from torch import nn
+sys.path.insert(0, sys.argv[2])
+from ferry_robot import LABELS
+from ferry_robot.preprocess import Preprocess
+torch.manual_seed(0)
+def block(i, o):
+    return nn.Sequential(nn.Conv2d(i, o, 3, padding=1), nn.ReLU(), nn.Conv2d(o, o, 3, padding=1), nn.ReLU(),
+                         nn.MaxPool2d(2))
+m = nn.Sequential(block(1, 16), block(16, 32), block(32, 64), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
+                  nn.Linear(64, len(LABELS))).eval()  # ~21M MACs per face: student-sized
+out = sys.argv[1]
+os.makedirs(out, exist_ok=True)
+torch.onnx.export(m, torch.zeros(1, 1, 48, 48), os.path.join(out, "model.onnx"), input_names=["input"],
+                  output_names=["logits"], dynamic_axes={"input": {0: "batch"}, "logits": {0: "batch"}},
+                  opset_version=17, dynamo=False)
+data = open(os.path.join(out, "model.onnx"), "rb").read()
+man = {"format": "ferry.release/1", "name": "timing-only-untrained-cnn",
+       "model": {"file": "model.onnx", "sha256": hashlib.sha256(data).hexdigest(), "size_bytes": len(data)},
+       "input": Preprocess().to_manifest("input"), "output": {"name": "logits", "kind": "logits"},
+       "labels": list(LABELS), "metrics": {"note": "untrained: timing only"}, "profile": {}, "lineage": []}
+json.dump(man, open(os.path.join(out, "manifest.json"), "w"), indent=2)
+print(sum(p.numel() for p in m.parameters()))
+'''
+
+
+# ---------------------------------------------------------------------- helpers
+def cpu_info() -> Dict[str, Any]:
+    model, flags = platform.processor() or "unknown", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name") and model in ("unknown", "", "x86_64"):
+                    model = line.split(":", 1)[1].strip()
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    isa = [f for f in ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f in flags]
+    return {"model": model, "isa": isa, "logical_cpus": os.cpu_count()}
+
+
+def peak_rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def pct(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values, np.float64), q)) if len(values) else float("nan")
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> Tuple[float, float]:
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    d = 1 + z * z / n
+    c = p + z * z / (2 * n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (c - h) / d, (c + h) / d
+
+
+def paired_ci(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0) -> Tuple[float, float]:
+    """95 % bootstrap CI of mean(b - a) for paired 0/1 outcomes."""
+    rng = np.random.RandomState(seed)
+    d = b.astype(np.float64) - a.astype(np.float64)
+    if len(d) == 0:
+        return float("nan"), float("nan")
+    means = d[rng.randint(0, len(d), (reps, len(d)))].mean(1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def resolve_model(arg: Optional[str], tmp: str) -> Tuple[str, bool]:
+    """(bundle dir, timing_only)."""
+    if arg:
+        return arg, False
+    default = os.path.join(REPO, "models", "release", "current")
+    if os.path.isdir(default):
+        return default, False
+    out = os.path.join(tmp, "timing_bundle")
+    r = subprocess.run([sys.executable, "-c", TIMING_MODEL, out, REPO], stdout=subprocess.PIPE, check=True)
+    print("no release bundle: exported a timing-only untrained CNN ({} params) to {}".format(
+        r.stdout.decode().strip(), out), file=sys.stderr)
+    return out, True
+
+
+def detectable_faces(faces: List[Any], need: int, side: int = 120) -> List[Any]:
+    """FER2013 crops that the cascade finds when pasted alone (so composed frames have a known face count)."""
+    det = FaceDetector(DetectConfig())
+    rng = np.random.RandomState(0)
+    out = []
+    for crop, label, key in faces:
+        frame, (box,) = compose_frame([crop], rng, side=(side, side))
+        found = det.detect(frame)
+        if len(found) == 1 and iou(found[0], box) > 0.5:
+            out.append((crop, label, key))
+            if len(out) >= need:
+                break
+    return out
+
+
+def frames_with(faces: List[Any], n: int, count: int, seed: int) -> List[np.ndarray]:
+    det = FaceDetector(DetectConfig())
+    rng = np.random.RandomState(seed)
+    frames = []
+    tries = 0
+    while len(frames) < count and tries < 50 * count:
+        tries += 1
+        idx = rng.choice(len(faces), n, replace=False)
+        frame, _ = compose_frame([faces[i][0] for i in idx], rng, side=(100, 140))
+        if len(det.detect(frame)) == n:
+            frames.append(frame)
+    if len(frames) < count:
+        raise RuntimeError("could only compose {} frames with {} detected faces".format(len(frames), n))
+    return frames
+
+
+# ---------------------------------------------------------------------- latency
+def bench_latency(bundle: Any, faces: List[Any], counts: Sequence[int], n_frames: int, warmup: int, threads: int,
+                  every: int, clock: str = "wall") -> List[Dict[str, Any]]:
+    """clock 'wall': perf_counter on the pinned cores; 'cpu': thread_time with 1 ORT and 1 OpenCV thread, i.e. the
+    CPU cost of a frame on one core, which does not depend on what else runs on the machine."""
+    rows = []
+    cv2_threads = cv2.getNumThreads()
+    if clock == "cpu":
+        cv2.setNumThreads(1)
+        threads = 1
+    for n in counts:
+        frames = frames_with(faces, n, 6, seed=100 + n)
+        pipe = Pipeline.from_bundle(bundle, threads=threads, detect=DetectConfig(every=every),
+                                    clock=time.thread_time if clock == "cpu" else time.perf_counter)
+        stages = {k: [] for k in ("detect", "preprocess", "classify", "render", "total")}  # type: Dict[str, List]
+        found = []
+        for i in range(warmup + n_frames):
+            res = pipe.process(frames[(i // 10) % len(frames)], render=True)  # 10 frames per scene, then the next
+            if i >= warmup:
+                for k in stages:
+                    stages[k].append(res.timings_ms[k])
+                found.append(len(res.faces))
+        row = {"faces": n, "detect_every": every, "frames": n_frames, "mean_faces_found": float(np.mean(found)),
+               "clock": clock, "threads": threads}
+        for k, v in stages.items():
+            row[k] = {"median": pct(v, 50), "p95": pct(v, 95)}
+        row["fps_median"] = 1000.0 / row["total"]["median"]
+        row["classify_per_face_ms"] = row["classify"]["median"] / max(1e-9, np.mean(found))
+        rows.append(row)
+        print("latency [{}]: {} faces (every {}): total median {:.1f} ms p95 {:.1f} ms, detect {:.1f}, classify {:.2f}, "
+              "render {:.2f}".format(clock, n, every, row["total"]["median"], row["total"]["p95"], row["detect"]["median"],
+                                     row["classify"]["median"], row["render"]["median"]), file=sys.stderr)
+    cv2.setNumThreads(cv2_threads)
+    return rows
+
+
+def bench_classifier(bundle: Any, threads: int, reps: int = 300) -> Dict[str, Any]:
+    """Classifier alone, batch 1 and 4 (median ms per batch)."""
+    from ferry_robot.classifier import Classifier
+
+    clf = Classifier.from_bundle(bundle, threads=threads)
+    out = {}
+    for b in (1, 4):
+        x = np.random.RandomState(0).randn(b, *bundle.manifest["input"]["shape"][1:]).astype(np.float32)
+        for _ in range(20):
+            clf(x)
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            clf(x)
+            ts.append(1000 * (time.perf_counter() - t0))
+        out["batch{}".format(b)] = {"median": pct(ts, 50), "p95": pct(ts, 95)}
+    return out
+
+
+# ---------------------------------------------------------------------- crop policy
+def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropPolicy], threads: int
+                ) -> Dict[str, Any]:
+    faces = load_faces(root, "test", per_class=per_class, seed=3)
+    pipe = Pipeline.from_bundle(bundle, threads=threads, smooth=False)
+    det = FaceDetector(DetectConfig())
+    rng = np.random.RandomState(11)
+    order = rng.permutation(len(faces))
+    labels = np.array([f[1] for f in faces])
+    orig_pred = np.concatenate([pipe.classify_crops([f[0] for f in faces[i:i + 256]]).argmax(1)
+                                for i in range(0, len(faces), 256)])
+    matched = []  # (face index, haar box, frame gray)
+    n_gt = 0
+    for k in range(0, len(order) - 3, 4):
+        idx = order[k:k + 4]
+        frame, gt = compose_frame([faces[i][0] for i in idx], rng, side=(100, 150))
+        gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        found = det.detect(frame)
+        n_gt += len(gt)
+        used = set()
+        for gi, g in enumerate(gt):
+            best = max(range(len(found)), key=lambda j: iou(g, found[j]), default=None)
+            if best is not None and best not in used and iou(g, found[best]) > 0.3:
+                used.add(best)
+                matched.append((int(idx[gi]), found[best], gray))
+    mi = np.array([m[0] for m in matched])
+    y = labels[mi]
+    ref = orig_pred[mi] == y
+    res = {"n_faces": len(faces), "n_pasted": n_gt, "n_found": len(matched), "recall": len(matched) / max(1, n_gt),
+           "acc_original_all": float((orig_pred == labels).mean()),
+           "acc_original_all_ci": wilson(int((orig_pred == labels).sum()), len(labels)),
+           "acc_original_found": float(ref.mean()), "acc_original_found_ci": wilson(int(ref.sum()), len(ref)),
+           "policies": []}
+    for pol in policies:
+        crops = [pol.crop(g, b) for _, b, g in matched]
+        pred = np.concatenate([pipe.classify_crops(crops[i:i + 256]).argmax(1) for i in range(0, len(crops), 256)])
+        ok = pred == y
+        res["policies"].append({"margin": pol.margin, "shift_y": pol.shift_y, "acc": float(ok.mean()),
+                                "acc_ci": wilson(int(ok.sum()), len(ok)), "delta_vs_original": float(ok.mean() -
+                                                                                                      ref.mean()),
+                                "delta_ci": paired_ci(ref, ok)})
+        print("crop policy margin {:+.2f} shift {:+.2f}: acc {:.3f} (original crops {:.3f}, n={})".format(
+            pol.margin, pol.shift_y, ok.mean(), ref.mean(), len(ok)), file=sys.stderr)
+    return res
+
+
+# ---------------------------------------------------------------------- report
+def write_report(path: str, r: Dict[str, Any]) -> None:
+    L = []
+    L.append("# Robot runtime benchmark")
+    L.append("")
+    L.append("Generated by `benchmarks/bench_robot.py` on {} — rerun: `{}`.".format(r["date"], r["command"]))
+    L.append("")
+    c = r["cpu"]
+    L.append("- CPU: {} ({} logical CPUs on the host; ISA: {}; no AVX-512 / VNNI unless listed)".format(
+        c["model"], c["logical_cpus"], ", ".join(c["isa"])))
+    L.append("- pinned to cores {} (os.sched_setaffinity), ONNX Runtime intra_op_num_threads={}, cv2 threads {}; "
+             "Python {}, onnxruntime {}, opencv {}, numpy {}".format(r["cores"], r["threads"], r["cv2_threads"],
+                                                                    r["python"], r["onnxruntime"], r["opencv"],
+                                                                    r["numpy"]))
+    L.append("- classifier: `{}`{}".format(r["model_name"], " — **TIMING-ONLY untrained CNN** (no release bundle "
+                                             "existed): latencies are representative, its labels are meaningless"
+                                             if r["timing_only"] else ""))
+    L.append("- load: {}".format(r["load_note"]))
+    L.append("")
+    L.append("## Frame latency, 640×480, end to end (ms; median / p95 over {} frames after {} warm-up)".format(
+        r["frames"], r["warmup"]))
+    L.append("")
+    L.append("`wall`: wall-clock on the 2 pinned cores, 2 ORT threads (what the robot sees, given the load line "
+             "above). `cpu`: CPU time of the frame with 1 ORT and 1 OpenCV thread (time.thread_time), which does not "
+             "depend on other load: an upper bound for one idle core.")
+    L.append("")
+    L.append("| clock | faces | detect every | detect | preprocess | classify | render | total | FPS (median) | "
+             "classify/face |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|")
+    for row in r["latency"]:
+        def mp(k: str) -> str:
+            return "{:.2f} / {:.2f}".format(row[k]["median"], row[k]["p95"])
+        L.append("| {} | {} | {} | {} | {} | {} | {} | {} | {:.0f} | {:.3f} |".format(
+            row["clock"], row["faces"], row["detect_every"], mp("detect"), mp("preprocess"), mp("classify"), mp("render"),
+            mp("total"), row["fps_median"], row["classify_per_face_ms"]))
+    L.append("")
+    cb = r["classifier_only"]
+    L.append("Classifier alone: batch 1 {:.3f} ms (p95 {:.3f}), batch 4 {:.3f} ms (p95 {:.3f}). Peak RSS of the "
+             "benchmark process: **{:.0f} MB** (VmHWM; includes FER2013 faces held for composing).".format(
+                 cb["batch1"]["median"], cb["batch1"]["p95"], cb["batch4"]["median"], cb["batch4"]["p95"],
+                 r["peak_rss_mb"]))
+    L.append("")
+    L.append("Targets (issue 6): ≥ 30 FPS with 4 faces, classifier ≤ 1 ms per face, RSS ≤ 150 MB.")
+    L.append("")
+    L.append("## Crop policy: accuracy on Haar-found faces vs the original crops")
+    L.append("")
+    cp = r.get("crop_policy")
+    if not cp:
+        L.append("Not run: {}.".format(r.get("crop_policy_note", "pass --crop-policy with a trained --model")))
+    else:
+        lo, hi = cp["acc_original_found_ci"]
+        L.append("{} FER2013 test faces pasted 4 per frame (100–150 px) into 640×480 frames; Haar found {} of {} "
+                 "(recall {:.1%}). Accuracy on the original 48×48 crops: all faces {:.1%}, the faces Haar found "
+                 "**{:.1%}** (95 % CI {:.1%}–{:.1%}, n={}). The same found faces, cropped from the Haar box:".format(
+                     cp["n_faces"], cp["n_found"], cp["n_pasted"], cp["recall"], cp["acc_original_all"],
+                     cp["acc_original_found"], lo, hi, cp["n_found"]))
+        L.append("")
+        L.append("| margin per side | shift down | accuracy (95 % CI) | Δ vs original crops (paired 95 % CI) |")
+        L.append("|---|---|---|---|")
+        for p in cp["policies"]:
+            L.append("| {:+.2f} | {:+.2f} | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} … {:+.1%}) |".format(
+                p["margin"], p["shift_y"], p["acc"], p["acc_ci"][0], p["acc_ci"][1], p["delta_vs_original"],
+                p["delta_ci"][0], p["delta_ci"][1]))
+        best = max(cp["policies"], key=lambda p: p["acc"])
+        L.append("")
+        L.append("Best: margin {:+.2f}, shift {:+.2f} ({:.1%} vs {:.1%} on the original crops).".format(
+            best["margin"], best["shift_y"], best["acc"], cp["acc_original_found"]))
+    L.append("")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".partial"
+    with open(tmp, "w") as f:
+        f.write("\n".join(L))
+    os.replace(tmp, path)
+
+
+def screenshot(bundle: Any, faces: List[Any], path: str, threads: int) -> None:
+    from ferry_robot.overlay import write_image
+
+    frame = frames_with(faces, 3, 1, seed=5)[0]
+    pipe = Pipeline.from_bundle(bundle, threads=threads, smooth=False)
+    write_image(path, pipe.process(frame).annotated)
+    print("wrote {}".format(path), file=sys.stderr)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", help="release bundle (default: models/release/current, else a timing-only CNN)")
+    p.add_argument("--frames", type=int, default=300)
+    p.add_argument("--warmup", type=int, default=30)
+    p.add_argument("--faces", type=int, nargs="+", default=[1, 2, 4])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--cores", type=int, default=2)
+    p.add_argument("--every", type=int, nargs="+", default=[1, 2], help="detect every k frames (rows per k)")
+    p.add_argument("--clock", nargs="+", default=["wall", "cpu"], choices=["wall", "cpu"],
+                   help="wall-clock on the pinned cores and/or single-thread CPU time")
+    p.add_argument("--crop-policy", action="store_true", help="run the crop-policy accuracy comparison")
+    p.add_argument("--per-class", type=int, default=150, help="FER2013 test faces per class for --crop-policy")
+    p.add_argument("--margins", type=float, nargs="+", default=[-0.1, -0.05, 0.0, 0.05, 0.1, 0.2])
+    p.add_argument("--shifts", type=float, nargs="+", default=[0.0, 0.05])
+    p.add_argument("--screenshot", metavar="PNG", help="also render an overlay of a composed frame to PNG")
+    p.add_argument("--out", default=os.path.join(REPO, "docs", "bench", "robot.md"))
+    p.add_argument("--load-note", default="", help="what else ran on the machine (goes into the report)")
+    args = p.parse_args(argv)
+    root = fer_dir()
+    if root is None:
+        print("error: set FER2013_DIR to the FER2013 folder (frames are composed from its test faces)",
+              file=sys.stderr)
+        return 2
+    allowed = sorted(os.sched_getaffinity(0))
+    cores = allowed[:args.cores]
+    os.sched_setaffinity(0, cores)
+    cv2.setNumThreads(args.cores)
+    tmp = tempfile.mkdtemp(prefix="ferry-bench-")
+    model, timing_only = resolve_model(args.model, tmp)
+    bundle = load_bundle(model)
+    pool = detectable_faces(load_faces(root, "test", per_class=10, seed=2), need=30)
+    import onnxruntime
+
+    report = {"date": datetime.date.today().isoformat(), "command": " ".join(["python"] + sys.argv),
+              "cpu": cpu_info(), "cores": cores, "threads": args.threads, "cv2_threads": cv2.getNumThreads(),
+              "python": platform.python_version(), "onnxruntime": onnxruntime.__version__, "opencv": cv2.__version__,
+              "numpy": np.__version__, "model": model, "model_name": bundle.name, "timing_only": timing_only,
+              "frames": args.frames, "warmup": args.warmup,
+              "load_note": args.load_note or "os.getloadavg() at start {}".format(
+                  ", ".join("{:.2f}".format(v) for v in os.getloadavg()))}
+    report["latency"] = []
+    for clock in args.clock:
+        for every in args.every:
+            report["latency"] += bench_latency(bundle, pool, args.faces, args.frames, args.warmup, args.threads,
+                                               every, clock)
+    report["classifier_only"] = bench_classifier(bundle, args.threads)
+    if args.crop_policy:
+        if timing_only:
+            report["crop_policy_note"] = "the timing-only model is untrained; pass --model with a trained bundle"
+        else:
+            pols = [CropPolicy(margin=m, shift_y=s) for s in args.shifts for m in args.margins]
+            report["crop_policy"] = crop_policy(bundle, root, args.per_class, pols, args.threads)
+    else:
+        report["crop_policy_note"] = "this run did not pass --crop-policy"
+    if args.screenshot:
+        screenshot(bundle, pool, args.screenshot, args.threads)
+    report["peak_rss_mb"] = peak_rss_mb()
+    write_report(args.out, report)
+    print(json.dumps(report, default=float))
+    print("wrote {}".format(args.out), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

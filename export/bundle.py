@@ -1,0 +1,130 @@
+"""Write a release bundle: a folder with ``model.onnx`` and ``manifest.json`` ("ferry.release/1").
+
+``write_bundle(art, measured, report, out_dir)`` copies the artifact's ONNX bytes unchanged (so the manifest's
+sha256 is the artifact's) and writes a manifest that describes the model completely: the input contract
+(``x = (pixel * scale - mean[c]) / std[c]`` after resizing the grayscale face crop to ``size`` with
+``interpolation``; NCHW float32), the output (name, logits or probabilities, labels in output-index order, argmax),
+the profile's figures with n and CIs, the profile and its verdict, and the lineage with sha256. The folder is built
+beside ``out_dir`` and renamed into place, so a killed write never leaves a half bundle that looks complete; the
+result is read back with :func:`ferry_robot.bundle.load_bundle` before it is kept.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from ferry.io import sha256_file
+from ferry_robot.bundle import FORMAT, MANIFEST, BundleError, load_bundle, validate_manifest
+from ferry_robot.preprocess import Preprocess
+from models.artifact import Artifact
+
+MODEL_FILE = "model.onnx"
+_CV2_NAMES = {"area": "INTER_AREA", "linear": "INTER_LINEAR", "cubic": "INTER_CUBIC", "nearest": "INTER_NEAREST"}
+_ACC_KEYS = ("n", "correct", "accuracy", "ci95_low", "ci95_high", "ci98_low", "ci98_high", "normal_ci95_low",
+             "normal_ci95_high", "normal_ci98_low", "normal_ci98_high", "macro_f1")
+
+
+def _metrics(m: dict[str, Any]) -> dict[str, Any]:
+    acc = m["accuracy"]
+    lat = m["latency"]
+    out: dict[str, Any] = {k: acc[k] for k in _ACC_KEYS}
+    out.update({
+        "ci_method": "Wilson score (ci95: z=1.96, ci98: z=2.33); normal_*: p ± z·sqrt(p(1-p)/n)",
+        "dataset": {"name": "FER2013", "split": "PublicTest (every image under test/<class>/)", "n": acc["n"],
+                    "layout": "test/<label>/<file>.jpg, 48x48 grayscale", "content_hash": acc.get("data_hash")},
+        "decision": "argmax over the output; label = labels[argmax]",
+        "per_class_recall": {k: v["recall"] for k, v in acc["per_class"].items()},
+        "per_class": acc["per_class"],
+        "confusion": {"rows": "true label", "cols": "predicted label", "matrix": acc["confusion"]},
+        "size_bytes": m["size"]["bytes"], "size_mb": m["size"]["mb"], "size_mib": m["size"]["mib"],
+        "params": m.get("params"), "macs": m.get("macs"),
+        "latency_ms": {
+            "face_batch1": {k: lat["face"][k] for k in ("runs", "median_ms", "p95_ms", "p99_ms")},
+            "frame": {k: lat["frame"][k] for k in ("faces", "runs", "median_ms", "p95_ms", "p99_ms")},
+            "what": "preprocessing of one crop (or N) + session.run, after warm-up",
+            "host": lat["host"], "runtime": lat["runtime"],
+        },
+        "rss_peak_mb": m["rss_peak_mb"],
+    })
+    for key in ("vs_teacher", "vs_parent"):
+        if m.get(key):
+            out[key] = m[key]
+    return out
+
+
+def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any], model_path: Path,
+                 name: str | None = None) -> dict[str, Any]:
+    """The manifest dict for ``art`` (already measured and gated in ``report``); validated before it is returned."""
+    pre = Preprocess.from_dict(art.preprocessing)
+    io = measured["io"]
+    inp = pre.to_manifest(io["input"])
+    inp["interpolation_cv2"] = _CV2_NAMES[pre.interpolation]
+    inp["recipe"] = ("gray = crop if 1 channel else cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY); "
+                     "img = gray if gray.shape == (h, w) else cv2.resize(gray, (w, h), interpolation=interpolation_cv2)"
+                     "; x[c] = (float32(img) * scale - mean[c]) / std[c] for each of the shape[1] channels "
+                     "(gray3: the same gray image in all three); stack as N x C x h x w float32")
+    prof = report["profile"]
+    verdict = measured["verdict"]
+    lineage = [dict(e) for e in art.lineage] + [{"name": art.name, "stage": art.stage, "sha256": art.sha256}]
+    m = {
+        "format": FORMAT,
+        "name": name or art.name,
+        "created": report["created"],
+        "model": {"file": MODEL_FILE, "sha256": sha256_file(model_path), "size_bytes": model_path.stat().st_size,
+                  "opset": io.get("opset"), "runtime": "onnxruntime (CPUExecutionProvider)"},
+        "input": inp,
+        "output": {"name": io["output"], "kind": io["output_kind"], "shape": [-1, len(measured["labels"])]},
+        "labels": list(measured["labels"]),
+        "metrics": _metrics(measured),
+        "profile": {"name": prof["name"], "file": prof.get("file"), "sha256": prof.get("sha256"),
+                    "verdict": verdict["verdict"], "checks": verdict["checks"], "warnings": verdict["warnings"],
+                    "limits": {k: prof[k] for k in ("cpu", "budget", "latency", "accuracy")}},
+        "lineage": lineage,
+        "source_artifact": {"name": art.name, "stage": art.stage, "sha256": art.sha256,
+                            "versions": art.versions},
+    }
+    validate_manifest(m, "manifest for " + art.name)
+    return m
+
+
+def write_bundle(art: Artifact, measured: dict[str, Any], report: dict[str, Any], out_dir: str | Path,
+                 name: str | None = None) -> Path:
+    """Write ``out_dir/model.onnx`` + ``out_dir/manifest.json`` atomically; returns ``out_dir``."""
+    out_dir = Path(out_dir).resolve()
+    if art.path.suffix != ".onnx":
+        raise BundleError(f"{art.path}: only ONNX artifacts can be released (stage {art.stage!r}); export it first")
+    if measured["sha256"] != art.sha256:
+        raise BundleError(f"{art.path}: the report measured sha256 {measured['sha256'][:12]}, the artifact is "
+                          f"{art.sha256[:12]}; rerun the profile")
+    if measured["size"]["files"] != [art.path.name]:
+        raise BundleError(f"{art.path}: uses ONNX external data {measured['size']['files'][1:]}; a bundle holds one "
+                          f"model.onnx — re-export without external data")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out_dir.name}-", dir=out_dir.parent))
+    try:
+        shutil.copyfile(art.path, tmp / MODEL_FILE)
+        if sha256_file(tmp / MODEL_FILE) != art.sha256:
+            raise BundleError(f"{art.path}: copy does not match the artifact's sha256 (file changing underneath?)")
+        manifest = manifest_for(art, measured, report, tmp / MODEL_FILE, name)
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        for f in (MODEL_FILE, MANIFEST):
+            with open(tmp / f, "rb") as fh:
+                os.fsync(fh.fileno())
+        load_bundle(str(tmp))  # the reader the robot uses must accept it
+        os.chmod(tmp, 0o755)
+        old = None
+        if out_dir.exists():
+            old = out_dir.with_name(f".old-{out_dir.name}-{os.getpid()}")
+            os.replace(out_dir, old)
+        os.replace(tmp, out_dir)
+        if old is not None:
+            shutil.rmtree(old)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return out_dir

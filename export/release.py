@@ -1,0 +1,94 @@
+"""``nox -s release``: write the release bundle of the best artifact that passed the profile's gate.
+
+``python -m export.release [--report reports/profile/profile.json] [--out models/release/fer2013] [--name NAME]
+[--artifact NAME_OR_SHA]``
+
+Best = highest lower bound of the accuracy CI (the profile's level), then the smallest file, then the fastest batch-1
+p95 (``profiles.gate.best``). ``--artifact`` picks a passing artifact by name or sha256 prefix instead. Exits 1 when
+no artifact passed, 2 on bad input; prints the bundle's path and manifest summary as JSON on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from ferry_robot.bundle import BundleError
+from models.artifact import Artifact, ArtifactError
+from profiles.gate import best
+
+log = logging.getLogger(__name__)
+DEFAULT_OUT = "models/release/fer2013"
+
+
+class ReleaseError(ValueError):
+    """Nothing can be released from this report (names the report and what to do)."""
+
+
+def choose(report: dict[str, Any], which: str | None = None) -> dict[str, Any]:
+    recs = report["artifacts"]
+    level = report["profile"]["accuracy"]["ci_level"]
+    if which:
+        hits = [r for r in recs if r["name"] == which or r["sha256"].startswith(which)]
+        if len(hits) != 1:
+            raise ReleaseError(f"--artifact {which!r} matches {len(hits)} measured artifacts; names: "
+                               f"{[r['name'] for r in recs]}")
+        if hits[0]["verdict"]["verdict"] != "pass":
+            raise ReleaseError(f"{which}: did not pass the gate: {hits[0]['verdict']['summary']}")
+        return hits[0]
+    chosen = best(recs, level)
+    if chosen is None:
+        lines = [f"{r['name']}: {r['verdict']['summary']}" for r in recs]
+        raise ReleaseError("no artifact passed profile {!r}; nothing to release:\n  ".format(report["profile"]["name"])
+                           + "\n  ".join(lines))
+    return chosen
+
+
+def release(report_path: Path, out_dir: Path, name: str | None = None, which: str | None = None) -> Path:
+    from export.bundle import write_bundle
+
+    report = json.loads(report_path.read_text())
+    chosen = choose(report, which)
+    art = Artifact.load(chosen["path"])  # verifies the file still has the measured sha256
+    out = write_bundle(art, chosen, report, out_dir, name)
+    a = chosen["accuracy"]
+    log.info("release: %s (%s, %s) -> %s: accuracy %.4f [98%% CI %.4f, %.4f] n=%d, %.3f MB, face p95 %.2f ms",
+             chosen["name"], chosen["stage"], chosen["sha256"][:12], out, a["accuracy"], a["ci98_low"], a["ci98_high"],
+             a["n"], chosen["size"]["mb"], chosen["latency"]["face"]["p95_ms"])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ferry-release", description=__doc__.splitlines()[0])
+    ap.add_argument("--report", default="reports/profile/profile.json", help="profile.json from profiles.run")
+    ap.add_argument("--out", default=DEFAULT_OUT, help="bundle folder to write (replaced atomically)")
+    ap.add_argument("--name", help="bundle name (default: the artifact's name)")
+    ap.add_argument("--artifact", help="release this passing artifact (name or sha256 prefix) instead of the best")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S", stream=sys.stderr)
+    report = Path(args.report)
+    if not report.exists():
+        log.error("release: %s does not exist; run `nox -s profile` first", report)
+        return 2
+    try:
+        out = release(report, Path(args.out), args.name, args.artifact)
+    except ReleaseError as e:
+        log.error("release: %s", e)
+        return 1
+    except (ArtifactError, BundleError) as e:
+        log.error("release: %s", e)
+        return 2
+    m = json.loads((out / "manifest.json").read_text())
+    print(json.dumps({"bundle": str(out), "name": m["name"], "sha256": m["model"]["sha256"],
+                      "accuracy": m["metrics"]["accuracy"], "ci98": [m["metrics"]["ci98_low"], m["metrics"]["ci98_high"]],
+                      "n": m["metrics"]["n"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

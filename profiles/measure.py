@@ -1,0 +1,448 @@
+"""Measurements of one artifact against a robot profile, each in a fresh subprocess pinned to the profile's cores.
+
+``measure(art, profile, data_dir, work_dir)`` returns one dict (JSON-ready): file size, params/MACs, latency at
+batch 1 and batch N (median/p95/p99 after warm-up, with the host's CPU model, ISA flags and load beside it), peak
+RSS, and accuracy on the test split (Wilson + normal CIs at z95/z98, macro-F1, per-class recall with CIs, confusion
+matrix). Per-item predictions are saved beside (``work_dir/<sha>.preds.npz``, keyed by image key) so
+:func:`paired` can compare two artifacts item by item (McNemar + CI of the paired difference).
+
+Why subprocesses: a fresh interpreter per measurement means no warm caches, allocator state or thread pools from
+an earlier model; ``os.sched_setaffinity`` pins it to the profile's cores before onnxruntime starts its threads, and
+``intra_op_num_threads`` = cores. The latency worker imports only what the robot runs (numpy, cv2, onnxruntime,
+the preprocessing contract), so its peak RSS is the robot process's, not this pipeline's.
+
+Worker entry point (internal): ``python -m profiles.measure --worker {latency,accuracy} SPEC.json OUT.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+ONNX_SUFFIXES = (".onnx",)
+TORCH_SUFFIXES = (".safetensors", ".pt", ".pth")
+ISA_FLAGS = ("avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16")
+_REPO = Path(__file__).resolve().parents[1]
+
+
+class MeasureError(RuntimeError):
+    """A measurement subprocess failed (names the artifact, the measurement and the subprocess's stderr tail)."""
+
+
+# ---------------------------------------------------------------------------------------------------------- host
+def host_info(cores: int | None = None) -> dict[str, Any]:
+    """CPU model, ISA flags (of the ones that matter to onnxruntime), cores, affinity and load of this host.
+
+    Read from /proc/cpuinfo (not ``optimize.teacher.hardware``, which imports torch: the latency worker must not).
+    """
+    model, flags = "unknown", []
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and model == "unknown":
+                model = line.split(":", 1)[1].strip()
+            if line.startswith("flags") and not flags:
+                flags = line.split(":", 1)[1].split()
+    except OSError:
+        pass
+    try:
+        affinity = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        affinity = list(range(os.cpu_count() or 1))
+    import platform
+
+    out = {"cpu": model, "isa": [f for f in ISA_FLAGS if f in flags], "machine": platform.machine(),
+           "cpu_count": os.cpu_count(), "affinity": affinity, "loadavg_1m": round(os.getloadavg()[0], 2)}
+    if cores is not None:
+        out["cores_requested"] = cores
+    return out
+
+
+def pin_cores(cores: int) -> list[int]:
+    """Pin this process to the first ``cores`` CPUs it may run on; returns the CPUs actually used."""
+    allowed = sorted(os.sched_getaffinity(0))
+    use = allowed[:cores]
+    os.sched_setaffinity(0, use)
+    return use
+
+
+def _rss_mb(field: str = "VmRSS") -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) * 1024 / 1e6  # kB -> MB
+    return float("nan")
+
+
+# ---------------------------------------------------------------------------------------------------------- static
+def kind_of(path: Path) -> str:
+    if path.suffix in ONNX_SUFFIXES:
+        return "onnx"
+    if path.suffix in TORCH_SUFFIXES:
+        return "torch"
+    raise MeasureError(f"{path}: cannot measure a {path.suffix!r} file; expected .onnx or a torch checkpoint")
+
+
+def file_size(path: Path) -> dict[str, Any]:
+    """Bytes of the model and of any ONNX external-data files it references; MB = 10^6 B, MiB = 2^20 B."""
+    files = [path]
+    if path.suffix == ".onnx":
+        import onnx
+
+        m = onnx.load(str(path), load_external_data=False)
+        ext = set()
+        for t in m.graph.initializer:
+            if t.data_location == onnx.TensorProto.EXTERNAL:
+                ext.update(e.value for e in t.external_data if e.key == "location")
+        files += [path.parent / e for e in sorted(ext)]
+    total = sum(f.stat().st_size for f in files)
+    return {"bytes": total, "mb": total / 1e6, "mib": total / 2**20, "files": [f.name for f in files]}
+
+
+def onnx_counts(path: Path) -> dict[str, int]:
+    """Parameters and multiply-accumulates (batch 1) counted from an ONNX graph.
+
+    Params: elements of the weight/bias initializers, excluding quantization scales and zero points and int64
+    shape constants. MACs: Conv/ConvInteger/QLinearConv, Gemm/MatMul(+Integer, QLinear) from inferred shapes.
+    """
+    import onnx
+    from onnx import shape_inference
+
+    m = onnx.load(str(path), load_external_data=False)
+    try:
+        m = shape_inference.infer_shapes(m)
+    except Exception as e:  # shape inference is best effort
+        log.warning("measure: shape inference failed for %s (%s); MACs will be partial", path.name, e)
+    g = m.graph
+    inits = {t.name: t for t in g.initializer}
+    qparam_idx = {"QuantizeLinear": (1, 2), "DequantizeLinear": (1, 2), "QLinearConv": (1, 2, 4, 5, 6, 7),
+                  "QLinearMatMul": (1, 2, 4, 5, 6, 7), "ConvInteger": (2, 3), "MatMulInteger": (2, 3),
+                  "QLinearAdd": (1, 2, 4, 5, 6, 7), "QLinearGlobalAveragePool": (1, 2, 3, 4)}
+    excluded = set()
+    for node in g.node:
+        for i in qparam_idx.get(node.op_type, ()):
+            if i < len(node.input):
+                excluded.add(node.input[i])
+    params = 0
+    for name, t in inits.items():
+        if name in excluded or t.data_type in (onnx.TensorProto.INT64, onnx.TensorProto.INT32):
+            continue
+        n = int(np.prod(t.dims)) if len(t.dims) else 1
+        if n > 1:
+            params += n
+
+    shapes: dict[str, list[int]] = {}
+    for vi in list(g.value_info) + list(g.input) + list(g.output):
+        dims = vi.type.tensor_type.shape.dim
+        shapes[vi.name] = [d.dim_value if d.HasField("dim_value") else 1 for d in dims]  # symbolic (batch) -> 1
+    for name, t in inits.items():
+        shapes[name] = list(t.dims)
+
+    def shp(name: str) -> list[int] | None:
+        return shapes.get(name)
+
+    macs = 0
+    for node in g.node:
+        op = node.op_type
+        if op in ("Conv", "ConvInteger", "QLinearConv"):
+            w_i, y = (3 if op == "QLinearConv" else 1), node.output[0]
+            w, out = shp(node.input[w_i]), shp(y)
+            if w and out and len(out) >= 3:
+                macs += int(np.prod(out[1:])) * int(np.prod(w[1:]))
+        elif op in ("Gemm", "MatMul", "MatMulInteger", "QLinearMatMul"):
+            a = shp(node.input[0])
+            out = shp(node.output[0])
+            if a and out:
+                k = a[-1]
+                if op == "Gemm":
+                    trans_a = next((at.i for at in node.attribute if at.name == "transA"), 0)
+                    k = a[0] if trans_a else a[-1]
+                macs += int(np.prod(out)) * int(k)
+    return {"params": int(params), "macs": int(macs)}
+
+
+def onnx_io(path: Path) -> dict[str, Any]:
+    """Input/output names and the output kind (probabilities when the graph ends in Softmax, else logits)."""
+    import onnx
+
+    m = onnx.load(str(path), load_external_data=False)
+    g = m.graph
+    init = {t.name for t in g.initializer}
+    inputs = [i.name for i in g.input if i.name not in init]
+    outputs = [o.name for o in g.output]
+    producer = {o: n for n in g.node for o in n.output}
+    last = producer.get(outputs[0]) if outputs else None
+    kind = "probabilities" if last is not None and last.op_type in ("Softmax", "LogSoftmax") else "logits"
+    if last is not None and last.op_type == "LogSoftmax":
+        kind = "logits"  # log-probabilities are logits up to a constant; argmax is the same
+    return {"input": inputs[0] if inputs else None, "inputs": inputs, "output": outputs[0] if outputs else None,
+            "outputs": outputs, "output_kind": kind, "opset": [{"domain": o.domain, "version": o.version}
+                                                              for o in m.opset_import]}
+
+
+# ---------------------------------------------------------------------------------------------------------- workers
+def _timed(fn, warmup: int, runs: int, max_seconds: float, min_runs: int, desc: str) -> np.ndarray:
+    from tqdm import tqdm
+
+    for _ in range(warmup):
+        fn()
+    out = []
+    deadline = time.perf_counter() + max_seconds
+    for i in tqdm(range(runs), desc=desc, unit="run", leave=False, file=sys.stderr, mininterval=1.0):
+        t0 = time.perf_counter_ns()
+        fn()
+        out.append((time.perf_counter_ns() - t0) / 1e6)
+        if i + 1 >= min_runs and time.perf_counter() > deadline:
+            break
+    return np.asarray(out)
+
+
+def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
+    """Robot-like process: load the model, time batch 1 and batch N end to end (preprocess + run)."""
+    from ferry_robot.preprocess import Preprocess
+
+    cores = spec["cores"]
+    pre = Preprocess.from_dict(spec["preprocessing"])
+    rng = np.random.default_rng(0)
+    side = spec["crop_size"]
+    crops = [rng.integers(0, 256, (side, side), dtype=np.uint8) for _ in range(spec["faces_per_frame"])]
+    if spec["kind"] == "onnx":
+        import onnxruntime as ort
+
+        rss_base = _rss_mb()
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = cores
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        t0 = time.perf_counter()
+        sess = ort.InferenceSession(spec["path"], so, providers=["CPUExecutionProvider"])
+        load_s = time.perf_counter() - t0
+        name = sess.get_inputs()[0].name
+
+        def run(batch):
+            return sess.run(None, {name: pre(batch)})[0]
+
+        runtime = {"onnxruntime": ort.__version__, "intra_op_num_threads": cores, "providers": sess.get_providers()}
+    else:
+        import torch
+
+        torch.set_num_threads(cores)
+        rss_base = _rss_mb()
+        from ferry.evaluate import load_predictor
+
+        t0 = time.perf_counter()
+        p = load_predictor(spec["path"], threads=cores)
+        load_s = time.perf_counter() - t0
+
+        def run(batch):
+            return p.predict_logits(batch)
+
+        runtime = {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+    m = spec["measure"]
+    one = _timed(lambda: run(crops[:1]), m["warmup"], m["runs"], m["max_seconds"], m["min_runs"], "latency b1")
+    n = len(crops)
+    frame = _timed(lambda: run(crops), max(1, m["warmup"] // 2), m["runs_frame"], m["max_seconds"], m["min_runs"],
+                   f"latency b{n}")
+    x1 = pre(crops[:1])
+    only = None
+    if spec["kind"] == "onnx":
+        only = _timed(lambda: sess.run(None, {name: x1}), 10, m["min_runs"], m["max_seconds"], m["min_runs"],
+                      "model only")
+    # Raw timings only: summarising here would import scipy and inflate the peak RSS we report.
+    return {
+        "samples_face_ms": one.tolist(), "samples_frame_ms": frame.tolist(),
+        "samples_model_only_ms": None if only is None else only.tolist(), "faces": n, "load_s": load_s,
+        "runtime": runtime, "rss_baseline_mb": rss_base, "rss_peak_mb": _rss_mb("VmHWM"), "crop": [side, side],
+    }
+
+
+def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
+    """Predict every test image; writes per-item predictions (keys, labels, scores) to spec['preds']."""
+    from ferry.data import load_folder
+    from ferry.evaluate import OnnxPredictor, load_predictor, summarize
+    from ferry_robot import LABELS
+    from ferry_robot.preprocess import Preprocess
+    from profiles.stats import Z95, Z98, per_class_recall_ci, wilson_ci
+
+    data = load_folder(spec["data"], subdirs=("test",), progress=False)
+    cores = spec["cores"]
+    if spec["kind"] == "onnx":
+        pred = OnnxPredictor(Path(spec["path"]), Preprocess.from_dict(spec["preprocessing"]), spec["labels"], cores,
+                             spec["output_kind"])
+    else:
+        import torch
+
+        torch.set_num_threads(cores)
+        pred = load_predictor(spec["path"], threads=cores)
+    if tuple(pred.labels) != tuple(LABELS):
+        raise MeasureError(f"{spec['path']}: label order {pred.labels} differs from FER2013's {LABELS}")
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    chunks = []
+    for i in tqdm(range(0, len(data), 256), desc="accuracy", unit="batch", leave=False, file=sys.stderr):
+        chunks.append(pred.predict_logits(data.images[i:i + 256]))
+    scores = np.concatenate(chunks).astype(np.float32)
+    wall = time.perf_counter() - t0
+    y_pred = scores.argmax(1)
+    out = summarize(data.labels, y_pred)
+    cm = np.asarray(out["confusion"])
+    out["per_class"] = {name: {**r, "ci95_low": wilson_ci(r["correct"], r["n"], Z95)[0],
+                               "ci95_high": wilson_ci(r["correct"], r["n"], Z95)[1]}
+                        for name, r in zip(LABELS, per_class_recall_ci(cm, Z98))}
+    out["data"] = str(spec["data"])
+    out["data_hash"] = data.content_hash
+    out["split"] = "test (every image under DATA/test/)"
+    out["wall_s"] = wall
+    out["scores_are"] = spec.get("output_kind", "logits")
+    if spec["kind"] == "onnx" and spec.get("output_kind") == "logits":
+        # A graph without a final Softmax whose rows all sum to 1 would be mislabelled: say so.
+        sums = scores.sum(1)
+        out["rows_sum_to_one"] = bool(np.allclose(sums, 1, atol=1e-3) and (scores >= 0).all())
+    np.savez(spec["preds"], keys=data.keys, y_true=data.labels, y_pred=y_pred, scores=scores)
+    return out
+
+
+def _worker_main(kind: str, spec_path: str, out_path: str) -> int:
+    spec = json.loads(Path(spec_path).read_text())
+    used = pin_cores(spec["cores"])  # before onnxruntime/torch start their thread pools
+    os.environ["OMP_NUM_THREADS"] = str(spec["cores"])
+    result = (_latency_worker if kind == "latency" else _accuracy_worker)(spec)
+    result["host"] = {**host_info(spec["cores"]), "pinned": used}
+    Path(out_path).write_text(json.dumps(result))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------- driver
+def _run_worker(kind: str, spec: dict[str, Any], work_dir: Path, tag: str, timeout: float) -> dict[str, Any]:
+    work_dir.mkdir(parents=True, exist_ok=True)
+    spec_path, out_path = work_dir / f"{tag}.{kind}.spec.json", work_dir / f"{tag}.{kind}.json"
+    spec_path.write_text(json.dumps(spec))
+    out_path.unlink(missing_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": str(spec["cores"]), "PYTHONPATH": str(_REPO) + os.pathsep +
+           os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "profiles.measure", "--worker", kind, str(spec_path), str(out_path)]
+    try:
+        proc = subprocess.run(cmd, cwd=_REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              timeout=timeout)
+    except subprocess.TimeoutExpired as e:
+        raise MeasureError(f"{spec['path']}: {kind} measurement ran past {timeout:.0f} s; raise measure.max_seconds "
+                           f"or check the host's load") from e
+    if proc.returncode != 0 or not out_path.exists():
+        tail = "\n".join(proc.stderr.strip().splitlines()[-15:])
+        raise MeasureError(f"{spec['path']}: {kind} measurement failed (exit {proc.returncode}):\n{tail}")
+    return json.loads(out_path.read_text())
+
+
+def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path) -> dict[str, Any]:
+    """Every figure of one artifact (an :class:`models.artifact.Artifact`) against ``profile``."""
+    work_dir = Path(work_dir)
+    path = Path(art.path)
+    kind = kind_of(path)
+    tag = f"{art.name}-{art.sha256[:12]}".replace("/", "_")
+    rec: dict[str, Any] = {"name": art.name, "stage": art.stage, "kind": kind, "path": str(path),
+                           "sha256": art.sha256, "parent_sha256": art.parent_sha256, "lineage": art.lineage,
+                           "preprocessing": art.preprocessing, "size": file_size(path)}
+    counts = {k: art.metrics[k] for k in ("params", "macs") if isinstance(art.metrics.get(k), (int, float))}
+    source = "record"
+    if kind == "onnx":
+        rec["io"] = onnx_io(path)
+        if len(counts) < 2:
+            counts = {**onnx_counts(path), **counts}
+            source = "onnx graph" if not counts.keys() & art.metrics.keys() else "record + onnx graph"
+    rec["params"], rec["macs"] = counts.get("params"), counts.get("macs")
+    rec["counts_source"] = source if counts else None
+    m = profile.measure
+    base = {"path": str(path), "kind": kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing}
+    labels = art.config.get("labels") if isinstance(art.config.get("labels"), list) else None
+    from ferry_robot import LABELS
+
+    labels = labels or list(LABELS)
+    rec["labels"] = labels
+    timeout = 4 * m.max_seconds + 600
+    t0 = time.perf_counter()
+    rec["latency"] = _run_worker("latency", {**base, "crop_size": m.crop_size, "measure": {
+        "warmup": m.warmup, "runs": m.runs, "runs_frame": m.runs_frame, "max_seconds": m.max_seconds,
+        "min_runs": m.min_runs}, "faces_per_frame": profile.latency.faces_per_frame}, work_dir, tag, timeout)
+    rec["latency"] = _summarise_latency(rec["latency"], work_dir / f"{tag}.timings.npz")
+    rec["rss_peak_mb"] = rec["latency"]["rss_peak_mb"]
+    if data_dir is not None:
+        preds = work_dir / f"{tag}.preds.npz"
+        rec["accuracy"] = _run_worker("accuracy", {**base, "data": str(data_dir), "labels": labels,
+                                                   "output_kind": rec.get("io", {}).get("output_kind", "logits"),
+                                                   "preds": str(preds)}, work_dir, tag, timeout)
+        rec["preds"] = str(preds)
+    rec["measure_wall_s"] = time.perf_counter() - t0
+    lat = rec["latency"]
+    acc = rec.get("accuracy", {})
+    log.info("measure: %s (%s): %.2f MB, face p95 %.2f ms, frame(%d) p95 %.2f ms, RSS %.0f MB%s [%s, %s]",
+             art.name, art.stage, rec["size"]["mb"], lat["face"]["p95_ms"], lat["frame"]["faces"],
+             lat["frame"]["p95_ms"], rec["rss_peak_mb"],
+             f", acc {acc['accuracy']:.4f} [98% {acc['ci98_low']:.4f}, {acc['ci98_high']:.4f}] n={acc['n']}"
+             if acc else "", lat["host"]["cpu"], ",".join(lat["host"]["isa"]))
+    return rec
+
+
+def _summarise_latency(raw: dict[str, Any], timings_path: Path) -> dict[str, Any]:
+    from profiles.stats import latency_summary
+
+    face = np.asarray(raw.pop("samples_face_ms"))
+    frame = np.asarray(raw.pop("samples_frame_ms"))
+    only = raw.pop("samples_model_only_ms")
+    np.savez(timings_path, face=face, frame=frame, model_only=np.asarray(only if only is not None else []))
+    raw["face"] = latency_summary(face)
+    raw["frame"] = {**latency_summary(frame), "faces": raw.pop("faces")}
+    raw["face_model_only"] = latency_summary(np.asarray(only)) if only is not None else None
+    raw["timings"] = str(timings_path)
+    return raw
+
+
+def load_preds(path: str | Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def paired(reference_preds: str | Path, candidate_preds: str | Path) -> dict[str, Any]:
+    """McNemar (exact) and the paired-difference CI of candidate vs reference, items matched by image key."""
+    from profiles.stats import paired_test
+
+    a, b = load_preds(reference_preds), load_preds(candidate_preds)
+    ia = {k: i for i, k in enumerate(a["keys"].tolist())}
+    ib = {k: i for i, k in enumerate(b["keys"].tolist())}
+    common = sorted(ia.keys() & ib.keys())
+    if not common:
+        raise MeasureError(f"{reference_preds} and {candidate_preds} share no image keys; were they measured on "
+                           f"the same test split?")
+    xa = np.array([ia[k] for k in common])
+    xb = np.array([ib[k] for k in common])
+    if not np.array_equal(a["y_true"][xa], b["y_true"][xb]):
+        raise MeasureError("the same image keys carry different labels in the two prediction files")
+    ca = a["y_pred"][xa] == a["y_true"][xa]
+    cb = b["y_pred"][xb] == b["y_true"][xb]
+    out = paired_test(ca, cb).to_dict()
+    out["unmatched"] = len(ia) + len(ib) - 2 * len(common)
+    out["agreement"] = float(np.mean(a["y_pred"][xa] == b["y_pred"][xb]))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ferry-measure", description="internal: one measurement in a subprocess")
+    ap.add_argument("--worker", choices=("latency", "accuracy"), required=True)
+    ap.add_argument("spec")
+    ap.add_argument("out")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    return _worker_main(args.worker, args.spec, args.out)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

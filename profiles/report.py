@@ -1,0 +1,268 @@
+"""The profile report: a Markdown table like the paper's Table 1, plots, and the Pareto frontier.
+
+``write_report(report, out_dir)`` writes ``profile.md``, ``accuracy_vs_size.png`` (accuracy with 98 % CI error bars
+against file size, Pareto frontier marked), ``accuracy_vs_latency.png`` and ``confusion.png`` (row-normalised
+confusion matrix per artifact). The JSON with every figure is written by :mod:`profiles.run`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ferry.io import atomic_path, write_bytes_atomic
+
+
+# ---------------------------------------------------------------------------------------------------------- pareto
+def _objectives(r: dict[str, Any], level: int = 98) -> tuple[float, float, float] | None:
+    acc = r.get("accuracy")
+    if not acc:
+        return None
+    return (acc[f"ci{level}_low"], r["size"]["mb"], r["latency"]["face"]["p95_ms"])
+
+
+def pareto(records: list[dict[str, Any]], level: int = 98) -> list[dict[str, Any]]:
+    """Mark ``r["pareto"]``: no other record is at least as good on accuracy CI lower bound (higher), file size
+    and batch-1 p95 latency (lower) and strictly better on one. Returns the frontier."""
+    pts = [(r, _objectives(r, level)) for r in records]
+    front = []
+    for r, p in pts:
+        if p is None:
+            r["pareto"] = False
+            continue
+        dominated = False
+        for s, q in pts:
+            if q is None or s is r:
+                continue
+            if q[0] >= p[0] and q[1] <= p[1] and q[2] <= p[2] and (q[0] > p[0] or q[1] < p[1] or q[2] < p[2]):
+                dominated = True
+                break
+        r["pareto"] = not dominated
+        if not dominated:
+            front.append(r)
+    return front
+
+
+# ---------------------------------------------------------------------------------------------------------- table
+def _f(v: Any, fmt: str, none: str = "—") -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return none
+    return format(v, fmt)
+
+
+def _si(n: Any) -> str:
+    if n is None:
+        return "—"
+    n = float(n)
+    for unit, d in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
+        if n >= d:
+            return f"{n / d:.2f}{unit}"
+    return f"{n:.0f}"
+
+
+def table(report: dict[str, Any]) -> str:
+    level = report["profile"]["accuracy"]["ci_level"]
+    n_faces = report["profile"]["latency"]["faces_per_frame"]
+    head = ["Model", "Stage", "Accuracy", f"{level}% CI (Wilson)", f"{level}% CI (normal)",
+            f"Δ vs teacher [{level}% CI], McNemar p", "Size MB (MiB)", "Params", "MACs", "Face p50 / p95 / p99 ms",
+            f"Frame ({n_faces} faces) p95 ms", "Peak RSS MB", "Pareto", "Verdict"]
+    rows = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for r in report["artifacts"]:
+        a = r.get("accuracy") or {}
+        t = r.get("vs_teacher")
+        f, fr = r["latency"]["face"], r["latency"]["frame"]
+        v = r["verdict"]
+        verdict = "**pass**" if v["verdict"] == "pass" else f"fail ({len(v['violations'])})"
+        rows.append("| " + " | ".join([
+            f"`{r['name']}`", r["stage"], _f(a.get("accuracy"), ".4f"),
+            f"[{_f(a.get(f'ci{level}_low'), '.4f')}, {_f(a.get(f'ci{level}_high'), '.4f')}]" if a else "—",
+            f"[{_f(a.get(f'normal_ci{level}_low'), '.4f')}, {_f(a.get(f'normal_ci{level}_high'), '.4f')}]"
+            if a else "—",
+            (f"{t['diff']:+.4f} [{t[f'diff_ci{level}_low']:+.4f}, {t[f'diff_ci{level}_high']:+.4f}], "
+             f"p={t['mcnemar_p']:.2g}") if t else ("reference" if r["stage"] == "teacher" else "—"),
+            f"{r['size']['mb']:.3f} ({r['size']['mib']:.3f})", _si(r.get("params")), _si(r.get("macs")),
+            f"{f['median_ms']:.2f} / {f['p95_ms']:.2f} / {f['p99_ms']:.2f}", f"{fr['p95_ms']:.2f}",
+            f"{r['rss_peak_mb']:.0f}", "★" if r.get("pareto") else "", verdict]) + " |")
+    return "\n".join(rows)
+
+
+def markdown(report: dict[str, Any], plots: dict[str, str]) -> str:
+    p = report["profile"]
+    level = p["accuracy"]["ci_level"]
+    host = report["host"]
+    lines = [
+        f"# Profile `{p['name']}` — {report['created']}",
+        "",
+        f"Command: `{report.get('command')}`  ",
+        f"Data: `{report.get('data')}` (test split: every image under `test/`)  ",
+        f"Host: {host['cpu']}, ISA {', '.join(host['isa']) or '-'}, {host['cpu_count']} CPUs; measurements pinned to "
+        f"{p['cpu']['cores']} core(s) with `intra_op_num_threads={p['cpu']['cores']}`  ",
+        f"Target: {p['cpu']['model']}; ISA assumed {p['cpu']['isa_required']}, absent {p['cpu']['isa_absent']}; "
+        f"verify on the robot with `{p['cpu']['verify']}`",
+        "",
+        f"Limits: model files ≤ {p['budget']['model_file_mb']} MB incl. {p['budget']['detector_files_mb']} MB of "
+        f"detector files; peak RSS ≤ {p['budget']['ram_mb']} MB; face p95 ≤ {p['latency']['face_p95_ms']} ms; frame "
+        f"({p['latency']['faces_per_frame']} faces) p95 ≤ {p['latency']['frame_p95_ms']} ms; accuracy {level}% "
+        f"Wilson lower bound ≥ {p['accuracy']['floor']}; paired drop vs teacher ({level}% upper bound) ≤ "
+        f"{p['accuracy']['max_drop_vs_teacher']}; vs parent ≤ {p['accuracy']['max_drop_vs_parent']}; per-class recall "
+        f"({p['accuracy']['recall_bound']}) ≥ {p['accuracy']['recall_floor']}.",
+        "",
+        "Latency: end to end per call (preprocessing of a "
+        f"{p['measure']['crop_size']}×{p['measure']['crop_size']} crop + inference), median/p95/p99 over the runs "
+        "after warm-up; size MB = 10^6 bytes, MiB = 2^20 bytes; ★ = on the Pareto frontier of accuracy lower bound "
+        "(higher), size and face p95 (lower).",
+        "",
+        table(report),
+        "",
+    ]
+    rc = report.get("release_candidate")
+    lines += [f"Release candidate (highest CI lower bound, then smallest, then fastest): "
+              f"`{rc['name']}` ({rc['sha256'][:12]})" if rc else "Release candidate: none — no artifact passes.", ""]
+    lines += ["## Latency detail", "", "| Model | face runs | face p95 95% CI ms | model-only p95 ms | frame runs | "
+              "load s | host load (1 min) |", "|---|---|---|---|---|---|---|"]
+    for r in report["artifacts"]:
+        L = r["latency"]
+        mo = L.get("face_model_only")
+        lines.append(f"| `{r['name']}` | {L['face']['runs']} | [{L['face']['p95_ci95_low_ms']:.2f}, "
+                     f"{L['face']['p95_ci95_high_ms']:.2f}] | {_f(mo and mo['p95_ms'], '.2f')} | "
+                     f"{L['frame']['runs']} | {L['load_s']:.2f} | {L['host']['loadavg_1m']} |")
+    lines += ["", f"## Per-class recall ({level}% Wilson CI, n per class)", ""]
+    labels = None
+    for r in report["artifacts"]:
+        if r.get("accuracy"):
+            labels = list(r["accuracy"]["per_class"])
+            break
+    if labels:
+        lines += ["| Model | macro-F1 | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
+        for r in report["artifacts"]:
+            a = r.get("accuracy")
+            if not a:
+                continue
+            cells = [f"{c['recall']:.3f} [{c['ci_low']:.2f}, {c['ci_high']:.2f}] n={c['n']}"
+                     for c in a["per_class"].values()]
+            lines.append(f"| `{r['name']}` | {a['macro_f1']:.4f} | " + " | ".join(cells) + " |")
+    lines += ["", "## Paired comparisons (exact McNemar on discordant pairs; Wald CI of the paired difference)", "",
+              "| Model | vs | n | ref only right | model only right | Δ accuracy | 95% CI | 98% CI | McNemar p |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in report["artifacts"]:
+        for label in ("vs_teacher", "vs_parent"):
+            t = r.get(label)
+            if t:
+                lines.append(f"| `{r['name']}` | {label[3:]} `{t['name']}` | {t['n']} | {t['a_only']} | {t['b_only']} "
+                             f"| {t['diff']:+.4f} | [{t['diff_ci95_low']:+.4f}, {t['diff_ci95_high']:+.4f}] | "
+                             f"[{t['diff_ci98_low']:+.4f}, {t['diff_ci98_high']:+.4f}] | {t['mcnemar_p']:.3g} |")
+    lines += ["", "## Gate", ""]
+    for r in report["artifacts"]:
+        v = r["verdict"]
+        lines.append(f"- `{r['name']}` ({r['sha256'][:12]}): **{v['verdict']}**")
+        for c in v["violations"]:
+            u = f" {c['unit']}" if c["unit"] else ""
+            lines.append(f"  - {c['check']}: observed {c['observed']}{u}, limit {c['limit']}{u} — {c['suggestion']}")
+        for w in v["warnings"]:
+            lines.append(f"  - warning: {w}")
+    lines += ["", "## Plots", ""] + [f"![{k}]({Path(v).name})" for k, v in plots.items()] + [""]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------------- plots
+def _save(fig, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=130, bbox_inches="tight")
+
+
+def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: bool) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    level = report["profile"]["accuracy"]["ci_level"]
+    floor = report["profile"]["accuracy"]["floor"]
+    recs = [r for r in report["artifacts"] if r.get("accuracy")]
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    for r in recs:
+        a = r["accuracy"]
+        x = r["size"]["mb"] if xkey == "size" else r["latency"]["face"]["p95_ms"]
+        ok = r["verdict"]["verdict"] == "pass"
+        ax.errorbar([x], [a["accuracy"]], yerr=[[a["accuracy"] - a[f"ci{level}_low"]],
+                                                [a[f"ci{level}_high"] - a["accuracy"]]],
+                    fmt="*" if r.get("pareto") else "o", ms=13 if r.get("pareto") else 7, capsize=4,
+                    color="tab:green" if ok else "tab:red", ecolor="0.3", zorder=3)
+        ax.annotate(f"{r['name']}\n({r['stage']})", (x, a["accuracy"]), textcoords="offset points", xytext=(8, 4),
+                    fontsize=7)
+    front = sorted((r for r in recs if r.get("pareto")),
+                   key=lambda r: r["size"]["mb"] if xkey == "size" else r["latency"]["face"]["p95_ms"])
+    if len(front) > 1:
+        xs = [r["size"]["mb"] if xkey == "size" else r["latency"]["face"]["p95_ms"] for r in front]
+        ax.plot(xs, [r["accuracy"][f"ci{level}_low"] for r in front], "--", color="tab:blue", lw=1,
+                label=f"Pareto frontier ({level}% lower bound)")
+    ax.axhline(floor, color="tab:orange", ls=":", label=f"floor on the {level}% lower bound ({floor})")
+    if xkey == "size":
+        ax.axvline(report["profile"]["budget"]["model_file_mb"] - report["profile"]["budget"]["detector_files_mb"],
+                   color="tab:purple", ls=":", label="file budget")
+    else:
+        ax.axvline(report["profile"]["latency"]["face_p95_ms"], color="tab:purple", ls=":", label="face p95 budget")
+    if log_x:
+        ax.set_xscale("log")
+    n = recs[0]["accuracy"]["n"] if recs else 0
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"accuracy (n={n}), {level}% Wilson CI")
+    ax.set_title(f"profile {report['profile']['name']}: ★ Pareto, green pass / red fail", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="lower right")
+    _save(fig, path)
+    plt.close(fig)
+
+
+def confusion_plot(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = [r for r in report["artifacts"] if r.get("accuracy")]
+    if not recs:
+        return
+    cols = min(3, len(recs))
+    rows = math.ceil(len(recs) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 4.4 * rows), squeeze=False)
+    for ax in axes.ravel()[len(recs):]:
+        ax.axis("off")
+    for ax, r in zip(axes.ravel(), recs):
+        cm = np.asarray(r["accuracy"]["confusion"], dtype=float)
+        labels = r["accuracy"]["labels"]
+        norm = cm / np.maximum(cm.sum(1, keepdims=True), 1)
+        ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
+        for i in range(cm.shape[0]):
+            for j in range(cm.shape[1]):
+                ax.text(j, i, f"{int(cm[i, j])}", ha="center", va="center", fontsize=6.5,
+                        color="white" if norm[i, j] > 0.5 else "black")
+        ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right", fontsize=7)
+        ax.set_yticks(range(len(labels)), [f"{lab} ({int(cm[i].sum())})" for i, lab in enumerate(labels)],
+                      fontsize=7)
+        ax.set_xlabel("predicted", fontsize=8)
+        ax.set_ylabel("true (n)", fontsize=8)
+        ax.set_title(f"{r['name']} ({r['stage']})\nacc {r['accuracy']['accuracy']:.4f}", fontsize=8)
+    fig.suptitle("Confusion matrices (counts; colour = row-normalised recall)", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def write_report(report: dict[str, Any], out_dir: str | Path) -> dict[str, Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plots = {"accuracy vs size": out_dir / "accuracy_vs_size.png",
+             "accuracy vs latency": out_dir / "accuracy_vs_latency.png",
+             "confusion matrices": out_dir / "confusion.png"}
+    _scatter(report, "size", "model file size (MB, log scale)", plots["accuracy vs size"], log_x=True)
+    _scatter(report, "latency", "latency per face, batch 1, p95 (ms, log scale)", plots["accuracy vs latency"],
+             log_x=True)
+    confusion_plot(report, plots["confusion matrices"])
+    plots = {k: str(v) for k, v in plots.items() if v.exists()}
+    md = out_dir / "profile.md"
+    write_bytes_atomic(md, markdown(report, plots).encode())
+    return {"markdown": md, **{k: Path(v) for k, v in plots.items()}}

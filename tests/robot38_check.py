@@ -1,0 +1,50 @@
+"""The robot runtime on the robot's Python (3.8, ROS Noetic) with only numpy, opencv and onnxruntime.
+
+1. Byte-compiles every module of ferry_robot/ with this interpreter (catches 3.9+ syntax).
+2. Imports each of them (catches 3.9+ stdlib APIs and runtime annotations evaluated at import, and any import of
+   torch, onnx or ferry/ training code), and checks that none pulled in torch/onnx/tqdm.
+3. Runs the runtime tests (tests/test_robot_*.py) without conftest.py (the training suite's). The ROS tests run
+   too when rospy imports (Debian's rospy is pure Python: the nox session adds it with a debian-ros.pth) and skip
+   with the reason otherwise; the training-parity test skips (no torch here).
+
+    python tests/robot38_check.py [extra pytest args]     # nox -s robot38
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from typing import List, Optional
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+FORBIDDEN = ("torch", "onnx", "tqdm", "timm", "ferry", "optimize", "export", "profiles", "models")
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    sys.path.insert(0, REPO)
+    pkg = os.path.join(REPO, "ferry_robot")
+    mods = sorted(f[:-3] for f in os.listdir(pkg) if f.endswith(".py"))
+    for m in mods:
+        src = os.path.join(pkg, m + ".py")
+        with open(src) as f:
+            compile(f.read(), src, "exec", dont_inherit=True)  # SyntaxError on 3.9+ syntax
+    for m in mods:
+        importlib.import_module("ferry_robot" if m == "__init__" else "ferry_robot." + m)
+    leaked = sorted(name for name in sys.modules if name.split(".")[0] in FORBIDDEN)
+    if leaked:
+        print("robot38: the runtime imported {}".format(", ".join(leaked)), file=sys.stderr)
+        return 1
+    print("robot38: Python {}: {} modules compile and import without torch/onnx".format(
+        sys.version.split()[0], len(mods)))
+    import pytest
+
+    tests = sorted(os.path.join(HERE, f) for f in os.listdir(HERE) if f.startswith("test_robot_") and f.endswith(".py"))
+    return int(pytest.main(["--noconftest", "-p", "no:cacheprovider", "-m", "not slow",
+                            "--rootdir", REPO, "-c", os.path.join(REPO, "pyproject.toml")] + tests +
+                           list(sys.argv[1:] if argv is None else argv)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""Release bundles: written from a profile report, accepted by the robot's reader, byte-reproducible, and
+self-describing — a minimal evaluator below, which imports nothing from this project (only onnxruntime, numpy, cv2
+and json), recomputes the manifest's accuracy from the bundle folder and a FER2013-layout folder alone."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import pytest
+
+from profile_fixtures import chain, fer_dir, profiled  # noqa: F401  (pytest fixtures)
+
+
+# ------------------------------------------------------------------------ the independent evaluator (no ferry code)
+def independent_accuracy(bundle: Path, data: Path) -> dict:
+    import cv2
+    import numpy as np
+    import onnxruntime as ort
+
+    m = json.loads((bundle / "manifest.json").read_text())
+    inp, out = m["input"], m["output"]
+    assert inp["layout"] == "NCHW" and inp["dtype"] == "float32"
+    h, w = inp["size"]
+    channels = inp["shape"][1]
+    interp = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC,
+              "nearest": cv2.INTER_NEAREST}[inp["interpolation"]]
+    mean = np.array(inp["mean"], np.float32).reshape(1, -1, 1, 1)
+    std = np.array(inp["std"], np.float32).reshape(1, -1, 1, 1)
+    sess = ort.InferenceSession(str(bundle / m["model"]["file"]), providers=["CPUExecutionProvider"])
+    labels = m["labels"]
+    xs, ys = [], []
+    for y, label in enumerate(labels):
+        for f in sorted((data / "test" / label).iterdir()):
+            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            if img.shape != (h, w):
+                img = cv2.resize(img, (w, h), interpolation=interp)
+            xs.append(img)
+            ys.append(y)
+    x = np.stack(xs).astype(np.float32)[:, None] * np.float32(inp["scale"])
+    if channels == 3:
+        x = np.repeat(x, 3, axis=1)
+    x = (x - mean) / std
+    scores = np.concatenate([sess.run([out["name"]], {inp["name"]: x[i:i + 64]})[0] for i in range(0, len(x), 64)])
+    pred = scores.argmax(1)
+    ys = np.array(ys)
+    k, n = int((pred == ys).sum()), len(ys)
+    p, z = k / n, 2.33
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return {"n": n, "correct": k, "accuracy": p, "ci98_low": centre - half, "ci98_high": centre + half}
+
+
+# ------------------------------------------------------------------------ tests
+@pytest.fixture(scope="module")
+def bundles(profiled, tmp_path_factory):
+    from export.release import release
+
+    out = tmp_path_factory.mktemp("bundles")
+    report = profiled["out"] / "profile.json"
+    best = release(report, out / "best")
+    int8 = release(report, out / "int8", which="fixture_student_int8")
+    return {"best": best, "int8": int8, "report": report, "out": out}
+
+
+@pytest.mark.parametrize("which", ["best", "int8"])
+def test_independent_evaluator_reproduces_manifest(bundles, fer_dir, which):
+    b = bundles[which]
+    m = json.loads((b / "manifest.json").read_text())
+    got = independent_accuracy(b, fer_dir)
+    assert got["n"] == m["metrics"]["n"] == m["metrics"]["dataset"]["n"]
+    assert got["correct"] == m["metrics"]["correct"]
+    assert got["accuracy"] == pytest.approx(m["metrics"]["accuracy"], abs=1e-12)
+    assert got["ci98_low"] == pytest.approx(m["metrics"]["ci98_low"], abs=1e-9)
+    assert got["ci98_high"] == pytest.approx(m["metrics"]["ci98_high"], abs=1e-9)
+
+
+def test_manifest_is_complete(bundles, chain):
+    m = json.loads((bundles["int8"] / "manifest.json").read_text())
+    assert m["format"] == "ferry.release/1" and m["name"] == "fixture_student_int8"
+    assert set(m["model"]) >= {"file", "sha256", "size_bytes"} and m["model"]["file"] == "model.onnx"
+    assert m["model"]["sha256"] == chain["int8"].sha256  # the artifact's bytes, unchanged
+    assert m["model"]["size_bytes"] == (bundles["int8"] / "model.onnx").stat().st_size
+    assert set(m["input"]) >= {"name", "shape", "dtype", "layout", "color", "size", "interpolation", "scale",
+                               "mean", "std"}
+    assert m["input"]["shape"] == [-1, 1, 48, 48] and m["input"]["color"] == "gray"
+    assert m["output"] == {"name": "logits", "kind": "logits", "shape": [-1, 7]}
+    assert m["labels"] == ["angry", "disgust", "fear", "happy", "sad", "surprise", "neutral"]
+    met = m["metrics"]
+    for k in ("n", "accuracy", "ci95_low", "ci95_high", "ci98_low", "ci98_high", "normal_ci98_low", "macro_f1",
+              "per_class_recall", "confusion", "latency_ms", "rss_peak_mb", "vs_teacher", "vs_parent"):
+        assert k in met, k
+    assert met["latency_ms"]["host"]["cpu"] and "isa" in met["latency_ms"]["host"]
+    assert m["profile"]["name"] == "fast" and m["profile"]["verdict"] == "pass"
+    assert [e["sha256"] for e in m["lineage"]] == [chain["teacher"].sha256, chain["student"].sha256,
+                                                   chain["int8"].sha256]
+
+
+def test_reader_accepts_and_detects_tampering(bundles, tmp_path):
+    import shutil
+
+    from ferry_robot.bundle import BundleError, load_bundle
+
+    b = load_bundle(str(bundles["int8"]))
+    assert b.labels[0] == "angry" and b.input_name == "input" and b.output_kind == "logits"
+    bad = tmp_path / "bad"
+    shutil.copytree(bundles["int8"], bad)
+    with open(bad / "model.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(BundleError, match="sha256|size"):
+        load_bundle(str(bad))
+
+
+def test_bundle_is_reproducible(bundles):
+    from export.release import release
+
+    again = release(bundles["report"], bundles["out"] / "int8-again", which="fixture_student_int8")
+    for f in ("model.onnx", "manifest.json"):
+        assert (again / f).read_bytes() == (bundles["int8"] / f).read_bytes()
+    # rewriting in place replaces atomically and leaves no temp folders behind
+    release(bundles["report"], bundles["int8"], which="fixture_student_int8")
+    assert sorted(os.listdir(bundles["out"])) == ["best", "int8", "int8-again"]
+
+
+def test_matches_ferry_evaluate(bundles, fer_dir):
+    from ferry.evaluate import evaluate
+
+    m = json.loads((bundles["int8"] / "manifest.json").read_text())
+    r = evaluate(bundles["int8"], fer_dir)
+    assert (r["n"], r["correct"]) == (m["metrics"]["n"], m["metrics"]["correct"])
+    assert r["per_class_recall"] == pytest.approx(m["metrics"]["per_class_recall"])
+
+
+def test_release_refuses_failing_and_unknown(bundles, profiled, tmp_path):
+    from export.release import ReleaseError, choose
+
+    rep = json.loads(bundles["report"].read_text())
+    with pytest.raises(ReleaseError, match="matches 0"):
+        choose(rep, "nope")
+    for r in rep["artifacts"]:
+        r["verdict"] = {"verdict": "fail", "summary": "fail: x"}
+    with pytest.raises(ReleaseError, match="no artifact passed"):
+        choose(rep)

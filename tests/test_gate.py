@@ -1,0 +1,162 @@
+"""Gate verdicts: constructed measurement records (every limit, observed value, limit, suggestion) and the fixture
+chain measured end to end by profiles.run (subprocess measurements, report, plots, exit codes)."""
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+
+from profile_fixtures import chain, fer_dir, profiled, write_profile  # noqa: F401  (pytest fixtures)
+from profiles import gate, run
+from profiles.profile import load_profile
+from profiles.report import pareto
+
+TIAGO = load_profile(Path(__file__).parents[1] / "profiles" / "tiago_pp.toml")
+LABELS = ["angry", "disgust", "fear", "happy", "sad", "surprise", "neutral"]
+
+
+def record(**over):
+    per_class = {k: {"n": 56 if k == "disgust" else 500, "correct": 0, "recall": 0.6, "ci_low": 0.5, "ci_high": 0.7,
+                     "ci95_low": 0.52, "ci95_high": 0.68} for k in LABELS}
+    r = {"name": "m", "sha256": "ab" * 32, "kind": "onnx", "stage": "int8",
+         "size": {"bytes": 2_000_000, "mb": 2.0, "mib": 1.907, "files": ["m.onnx"]},
+         "rss_peak_mb": 120.0,
+         "latency": {"face": {"p95_ms": 3.0, "median_ms": 2.0, "p99_ms": 4.0},
+                     "frame": {"p95_ms": 9.0, "faces": 4},
+                     "host": {"cpu": "AMD EPYC", "isa": ["avx2", "fma"], "pinned": [0, 1], "loadavg_1m": 0.1}},
+         "accuracy": {"n": 3589, "accuracy": 0.66, "ci98_low": 0.641, "ci98_high": 0.679, "ci95_low": 0.645,
+                      "ci95_high": 0.675, "per_class": per_class}}
+    for k, v in over.items():
+        node = r
+        *path, last = k.split("__")
+        for p in path:
+            node = node[p]
+        node[last] = v
+    return r
+
+
+def pair(diff, lo98, lo95=None, p=0.01):
+    return {"diff": diff, "diff_ci98_low": lo98, "diff_ci98_high": diff + (diff - lo98),
+            "diff_ci95_low": lo95 if lo95 is not None else lo98, "diff_ci95_high": 0.0, "mcnemar_p": p}
+
+
+def test_passing_record():
+    v = gate.gate(record(), TIAGO, pair(-0.01, -0.02), pair(-0.002, -0.006), teacher_expected=True,
+                  parent_expected=True)
+    assert v.passed, v.summary()
+    assert v.violations == () and v.warnings == ()
+    assert {c.check.split(" ")[0] for c in v.checks} >= {"runtime", "model", "peak", "latency", "accuracy", "recall",
+                                                         "paired"}
+
+
+def test_every_violation_listed_with_observed_limit_and_suggestion():
+    r = record(size__mb=160.0, rss_peak_mb=900.0, latency__face__p95_ms=40.0, latency__frame__p95_ms=120.0,
+               accuracy__ci98_low=0.55)
+    r["accuracy"]["per_class"]["disgust"]["recall"] = 0.10
+    v = gate.gate(r, TIAGO, pair(-0.05, -0.065), pair(-0.03, -0.04), teacher_expected=True, parent_expected=True)
+    assert not v.passed
+    bad = {c.check.split(" (")[0]: c for c in v.violations}
+    assert set(bad) == {"model file", "peak RSS", "latency per face, batch 1, p95", "latency per frame, 4 faces, p95",
+                        "accuracy 98% CI lower bound", "recall disgust", "paired drop vs teacher",
+                        "paired drop vs parent"}
+    assert bad["model file"].observed == 160.0 and bad["model file"].limit == pytest.approx(149.07)
+    assert bad["latency per face, batch 1, p95"].limit == 15.0
+    assert bad["paired drop vs teacher"].observed == pytest.approx(0.065)  # upper bound of the drop
+    assert bad["paired drop vs teacher"].limit == 0.03
+    assert "n=56" in bad["recall disgust"].check
+    assert all(c.suggestion for c in v.violations)
+    text = v.summary()
+    assert "observed 160 MB, limit 149.1 MB" in text and "quantize" in text
+
+
+def test_drop_gated_on_upper_bound_not_point():
+    # point drop 2 pp is inside the 3 pp margin, but the 98 % upper bound (3.5 pp) is not
+    v = gate.gate(record(), TIAGO, pair(-0.02, -0.035), None, teacher_expected=True)
+    assert [c.check.split(" (")[0] for c in v.violations] == ["paired drop vs teacher"]
+
+
+def test_missing_inputs_fail_rather_than_pass():
+    r = record(kind="torch")
+    del r["accuracy"]
+    v = gate.gate(r, TIAGO, None, None, teacher_expected=True)
+    names = [c.check for c in v.violations]
+    assert "runtime" in names and "accuracy" in names and "paired drop vs teacher" in names
+    # a teacher itself (no teacher in its lineage) is not compared with one
+    v = gate.gate(record(), TIAGO, None, None, teacher_expected=False)
+    assert v.passed
+
+
+def test_host_warnings_and_isa_limit():
+    r = record(latency__host={"cpu": "Xeon", "isa": ["avx2", "fma", "avx512f", "avx512_vnni"], "pinned": [0],
+                              "loadavg_1m": 3.0})
+    v = gate.gate(r, TIAGO, None, None)
+    assert v.passed and len(v.warnings) == 3
+    assert any("avx512_vnni" in w and "VNNI" in w for w in v.warnings)
+    strict = TIAGO.__class__(**{**TIAGO.__dict__, "measure": TIAGO.measure.__class__(
+        **{**TIAGO.measure.__dict__, "host_isa_must_match": True})})
+    v = gate.gate(r, strict, None, None)
+    assert not v.passed and [c.check for c in v.violations] == ["host ISA"]
+
+
+def test_ranking_and_pareto():
+    a = record(name="a", sha256="a" * 64, accuracy__ci98_low=0.65)
+    b = record(name="b", sha256="b" * 64, accuracy__ci98_low=0.65, size__bytes=1_000_000, size__mb=1.0)
+    c = record(name="c", sha256="c" * 64, accuracy__ci98_low=0.70)  # best, but fails
+    d = record(name="d", sha256="d" * 64, accuracy__ci98_low=0.60, size__mb=0.5, latency__face__p95_ms=1.0)
+    for r, ok in ((a, True), (b, True), (c, False), (d, True)):
+        r["verdict"] = {"verdict": "pass" if ok else "fail"}
+    assert gate.best([a, b, c, d])["name"] == "b"  # ties on the lower bound: smaller file wins
+    e = copy.deepcopy(b)
+    e.update(name="e", sha256="e" * 64)
+    e["latency"]["face"]["p95_ms"] = 1.5
+    assert gate.best([a, b, e])["name"] == "e"  # then faster
+    assert gate.best([c]) is None
+    front = {r["name"] for r in pareto([a, b, c, d])}
+    assert front == {"b", "c", "d"}  # a is dominated by b (same bound, smaller, same latency)
+
+
+def test_profile_run_end_to_end(profiled, chain):
+    assert profiled["rc"] == 0
+    rep = profiled["report"]
+    names = [r["name"] for r in rep["artifacts"]]
+    assert names == ["fixture_teacher", "fixture_student", "fixture_student_int8"]  # references pulled in
+    by = {r["name"]: r for r in rep["artifacts"]}
+    q = by["fixture_student_int8"]
+    assert q["vs_teacher"]["name"] == "fixture_teacher" and q["vs_parent"]["name"] == "fixture_student"
+    assert q["accuracy"]["n"] == 76 and 0 < q["accuracy"]["ci98_low"] < q["accuracy"]["accuracy"]
+    assert q["latency"]["host"]["pinned"] == sorted(q["latency"]["host"]["pinned"])[:2]
+    assert q["latency"]["runtime"]["intra_op_num_threads"] == 2
+    assert q["latency"]["face"]["runs"] >= 40 and q["latency"]["frame"]["faces"] == 4
+    assert q["latency"]["host"]["cpu"] and "isa" in q["latency"]["host"]
+    assert q["rss_peak_mb"] > q["latency"]["rss_baseline_mb"] > 10
+    assert by["fixture_teacher"]["params"] == 126  # from the record
+    assert by["fixture_student"]["macs"] == 7 * 46 * 46 * 9 + 7 * 7  # counted from the graph
+    assert rep["release_candidate"]["name"] in names
+    assert all(r["verdict"]["verdict"] == "pass" for r in rep["artifacts"]), [r["verdict"]["summary"]
+                                                                                  for r in rep["artifacts"]]
+    out = profiled["out"]
+    for f in ("profile.md", "accuracy_vs_size.png", "accuracy_vs_latency.png", "confusion.png"):
+        assert (out / f).stat().st_size > 0
+    assert (out / "accuracy_vs_size.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "profile.md").read_text()
+    assert "| `fixture_student_int8` | int8 |" in md and "★" in md and "McNemar" in md
+
+
+def test_profile_run_fails_when_nothing_passes(tmp_path, chain, fer_dir, capsys):
+    prof = write_profile(tmp_path / "strict.toml", floor=0.95)
+    rc = run.main([str(chain["student"].path), "--profile", str(prof), "--data", str(fer_dir), "--search",
+                   str(chain["teacher"].path.parent), "--out", str(tmp_path / "out"), "--no-references"])
+    assert rc == 1
+    rep = json.loads((tmp_path / "out" / "profile.json").read_text())
+    assert rep["release_candidate"] is None
+    v = rep["artifacts"][0]["verdict"]
+    assert v["verdict"] == "fail" and any(c["limit"] == 0.95 for c in v["violations"])
+    # its teacher was not measured (--no-references) although the lineage has one: that is a violation too
+    assert any(c["check"] == "paired drop vs teacher" for c in v["violations"])
+
+
+def test_bad_profile_exits_2(tmp_path, chain):
+    p = tmp_path / "bad.toml"
+    p.write_text('name = "x"\n[cpu]\ncorez = 2\n')
+    assert run.main([str(chain["student"].path), "--profile", str(p), "--out", str(tmp_path / "o")]) == 2
