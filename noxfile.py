@@ -60,3 +60,9 @@ def evaluate(session: nox.Session) -> None:
 def teacher(session: nox.Session) -> None:
     """Train a teacher from a recipe (resumable)."""
     _stage(session, "optimize.teacher")
+
+
+@nox.session(python=False)
+def distill(session: nox.Session) -> None:
+    """Run a recipe end to end: teacher (if missing) → distill → prune → export → quantize."""
+    _stage(session, "ferry.pipeline")

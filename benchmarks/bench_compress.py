@@ -205,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
         paired = stats.paired_test(by[r.parent].correct, r.correct).to_dict() if r.parent else None
         entry = {"key": r.key, "label": r.label, "kind": r.kind, "artifact": str(r.art.path),
                  "sha256": r.art.sha256, "parent": r.parent, "bytes": r.bytes, "params": r.params, "macs": r.macs,
-                 "latency_ms": {str(b): {"median": med[(r.key, b)], "p95": p95[(r.key, b)], "n": len(r.lat[b])}
+                 "latency_ms": {str(b): {"median": med[(r.key, b)], "p95": p95[(r.key, b)],
+                                         "min": float(np.min(r.lat[b]) * 1e3), "n": len(r.lat[b])}
                                 for b in batches},
                  "publictest": acc, "paired_vs_parent": paired}
         if r.key == "pruned_int8":
@@ -225,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
             "int8_vs_teacher_drop_pt": -100 * q["paired_vs_teacher"]["diff"],
             "int8_bytes": q["bytes"],
         }
-    record = {"command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
+    load_end = os.getloadavg()
+    record = {"load_avg_at_end": load_end, "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
               "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "cpu": hw["cpu"],
               "isa": hw["isa"], "machine": platform.machine(), "pinned_cpus": cpus, "threads": args.threads,
               "load_avg_at_start": load_avg, "runs": args.runs, "rounds": args.rounds, "warmup": args.warmup,
@@ -248,7 +250,9 @@ def render(rec: dict[str, Any], batches: list[int]) -> str:
         f"- date: {rec['date']}",
         f"- CPU: {rec['cpu']} ({rec['machine']}), ISA flags: {', '.join(rec['isa']) or 'none of avx2/avx512/vnni/amx'}"
         f"; pinned to CPUs {rec['pinned_cpus']}, {rec['threads']} threads (torch.set_num_threads, ORT "
-        f"intra_op_num_threads), load average at start {', '.join(f'{x:.2f}' for x in rec['load_avg_at_start'])}",
+        f"intra_op_num_threads), load average (1/5/15 min) at start {', '.join(f'{x:.2f}' for x in rec['load_avg_at_start'])}"
+        f", at end {', '.join(f'{x:.2f}' for x in rec['load_avg_at_end'])} (a load above 2 means other processes shared "
+        f"the 2 cores: medians and p95 are then inflated; the minimum is the least disturbed run)",
         f"- latency: {rec['warmup']} warm-up runs, then {rec['runs']} timed runs per model and batch size in "
         f"{rec['rounds']} interleaved rounds; wall time of one forward (torch.inference_mode / InferenceSession.run)",
         f"- accuracy: FER2013 PublicTest, n = {rec['n_test']}, 98 % Wilson CI; paired difference vs the parent row "
@@ -258,7 +262,7 @@ def render(rec: dict[str, Any], batches: list[int]) -> str:
     head = ["model", "kind", "params", "MACs", "size"]
     for b in batches:
         head += [f"b{b} median ms", f"b{b} p95 ms"]
-    head += ["PublicTest acc [98 % CI]", "Δ vs parent, pt [98 % CI]", "McNemar p"]
+    head += ["min ms (" + "/".join(f"b{b}" for b in batches) + ")", "PublicTest acc [98 % CI]", "Δ vs parent, pt [98 % CI]", "McNemar p"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rec["rows"]:
         a = r["publictest"]
@@ -267,6 +271,7 @@ def render(rec: dict[str, Any], batches: list[int]) -> str:
         for b in batches:
             lat = r["latency_ms"][str(b)]
             cells += [f"{lat['median']:.3f}", f"{lat['p95']:.3f}"]
+        cells.append(" / ".join(f"{r['latency_ms'][str(b)]['min']:.3f}" for b in batches))
         cells.append(f"{100 * a['accuracy']:.2f} % [{100 * a['ci98_low']:.2f}, {100 * a['ci98_high']:.2f}]")
         p = r["paired_vs_parent"]
         if p:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import shutil
 import tempfile
 import time
@@ -150,8 +151,9 @@ def latency(path: str | Path, x: np.ndarray, runs: int, warmup: int, threads: in
         t0 = time.perf_counter()
         sess.run([OUTPUT_NAME], feed)
         t[i] = time.perf_counter() - t0
-    return {"median_ms": float(np.median(t) * 1e3), "p95_ms": float(np.percentile(t, 95) * 1e3), "runs": runs,
-            "batch": int(len(x)), "threads": threads}
+    return {"median_ms": float(np.median(t) * 1e3), "p95_ms": float(np.percentile(t, 95) * 1e3),
+            "min_ms": float(t.min() * 1e3), "runs": runs, "batch": int(len(x)), "threads": threads,
+            "load_avg_1min": os.getloadavg()[0]}
 
 
 def _quantize_once(prep: Path, dest: Path, x_calib: np.ndarray, cfg: QuantizeConfig, act: str, reduce: bool,

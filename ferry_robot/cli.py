@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="FILE", help="write the annotated image (--image) or video (.avi/.mp4)")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default 2)")
     p.add_argument("--detect-every", type=int, default=None, metavar="K",
-                   help="run the face cascade every K frames, tracking in between (default 1 for files, 2 live)")
+                   help="run the face cascade every K frames, tracking in between (default 1 for files, 3 live)")
     p.add_argument("--margin", type=float, default=None, help="crop margin per side, fraction of the face box")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
     p.add_argument("--no-smooth", action="store_true", help="disable temporal smoothing of the scores")
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
             ".png", ".jpg", ".jpeg", ".bmp"):
         raise UsageError("--out {}: an --image run writes an image; use .png or .jpg".format(args.out))
     live = args.camera is not None
-    every = args.detect_every or (2 if live else 1)
+    every = args.detect_every or (3 if live else 1)
     crop = CropPolicy() if args.margin is None else CropPolicy(margin=args.margin)
     pipe = Pipeline.from_bundle(bundle, threads=args.threads, detect=DetectConfig(every=every), crop=crop,
                                 smooth=not args.no_smooth and args.image is None)

@@ -32,7 +32,7 @@ class DetectorError(ValueError):
 class DetectConfig:
     cascade: str = "haarcascade_frontalface_default.xml"  # a file in cv2.data.haarcascades, or a path
     detect_width: int = 320  # downscale the frame to this width before the cascade (0: full resolution)
-    scale_factor: float = 1.1  # cascade pyramid step
+    scale_factor: float = 1.15  # cascade pyramid step (1.10: +3 % recall, +33 % time; docs/bench/robot.md)
     min_neighbors: int = 5  # cascade grouping threshold (higher: fewer false positives)
     min_size: int = 48  # smallest face side, in original frame pixels
     max_faces: int = 8  # keep the largest faces only

@@ -196,9 +196,11 @@ class Renderer:
             ty = y - 6 if y - tht - 10 >= 0 else y + h + tht + 6
             cv2.rectangle(img, (x, ty - tht - 4), (x + tw + 6, ty + 4), color, -1)
             cv2.putText(img, tag, (x + 3, ty), _FONT, 0.5, _INK, 1, _AA)
-        taken = [tuple(int(v) for v in f.box) for f in faces]  # panels avoid every face and earlier panels
-        for face in faces:
-            px, py = self._place(img.shape, face.box, [b for b in taken if b != tuple(int(v) for v in face.box)])
+        # panels avoid every face (with its tag above it) and the panels already placed
+        tagged = [(int(f.box[0]), int(f.box[1]) - 24, int(f.box[2]), int(f.box[3]) + 24) for f in faces]
+        taken = list(tagged)
+        for i, face in enumerate(faces):
+            px, py = self._place(img.shape, face.box, [b for j, b in enumerate(taken) if j != i])
             pw, ph = self.panel_size()
             taken.append((px, py, pw, ph))
             self._panel(img, face, (px, py))
@@ -210,8 +212,9 @@ class Renderer:
                 parts.append("{:.1f} ms".format(total_ms))
             text = "  ".join(parts)
             (tw, tht), _ = cv2.getTextSize(text, _FONT, 0.5, 1)
-            _blend_rect(img, 0, 0, tw + 12, tht + 12, (0, 0, 0), 0.55)
-            cv2.putText(img, text, (6, tht + 6), _FONT, 0.5, (255, 255, 255), 1, _AA)
+            H = img.shape[0]
+            _blend_rect(img, 0, H - tht - 12, tw + 12, H, (0, 0, 0), 0.55)  # bottom left: clear of face tags
+            cv2.putText(img, text, (6, H - 6), _FONT, 0.5, (255, 255, 255), 1, _AA)
         return img
 
 

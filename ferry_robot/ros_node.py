@@ -67,7 +67,7 @@ class NodeConfig:
     torso_topic: str = "/torso_controller/safe_command"
     joint_states_topic: str = "/joint_states"
     threads: int = 2  # ONNX Runtime intra-op threads
-    detect_every: int = 2  # Haar every k frames, template tracking between
+    detect_every: int = 3  # Haar every k frames, template tracking between
     queue_size: int = 1  # frames waiting for the worker (older ones are dropped)
     max_age: float = 0.5  # s; frames older than this when the worker gets to them are dropped
     master_check: float = 1.0  # s between master liveness checks

@@ -68,6 +68,7 @@ class PruneConfig:
     #                        epoch count (with the same aug and loop.seed) to reuse its cache as is.
     taylor_batches: int = 8  # labelled batches whose gradients feed the Taylor importance
     max_layer_ratio: float = 0.9  # no layer loses more than this fraction of its channels
+    train_subset: int = 0  # recover on this many training images (seeded draw); 0 = all of them
     data: DataConfig = field(default_factory=DataConfig)
     loop: trainer.LoopConfig = field(default_factory=_recovery_loop)
     aug: augment.AugConfig = field(default_factory=augment.AugConfig)
@@ -88,6 +89,8 @@ class PruneConfig:
             errs.append(f"kd_T must be > 0, got {self.kd_T}")
         if not 0.0 <= self.kd_alpha <= 1.0:
             errs.append(f"kd_alpha must be in [0, 1], got {self.kd_alpha}")
+        if self.train_subset < 0:
+            errs.append(f"train_subset must be >= 0, got {self.train_subset}")
         if self.cache_epochs < 0:
             errs.append(f"cache_epochs must be >= 0, got {self.cache_epochs}")
         if self.taylor_batches < 1:
@@ -272,6 +275,9 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
     base_history = list(card.get(PRUNING_KEY, {}).get("history", []))
     params0, macs0 = registry.count_params(model), registry.count_macs(model, tuple(shape))
     data = prepared or prepare(cfg.data, pre)
+    if 0 < cfg.train_subset < len(data.train_y):
+        keep = np.sort(np.random.default_rng(cfg.loop.seed).permutation(len(data.train_y))[:cfg.train_subset])
+        data = dataclasses.replace(data, train_x=data.train_x[keep], train_y=data.train_y[keep])
     parent_logits = trainer.predict_logits(model, data.test_x, pre, desc="parent test")
 
     # the pruner sees src as loaded (already pruned if src was); a resumed run replays its finished steps on it
@@ -350,6 +356,7 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
                  "parent_test": agree["parent_test"], "paired_vs_parent": agree["paired_vs_parent"],
                  "steps": [{k: v for k, v in r.items() if k != "history"} for r in history_rows],
                  "kd_teacher": kd_teacher, "reload_max_abs_diff": diff, "data_hash": data.content_hash,
+                 "train_n": int(len(data.train_y)),
                  "hardware": hardware()})
     art.save()
     t = agree["test"]

@@ -91,12 +91,15 @@ def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | N
     b, lat, acc_spec = profile.budget, profile.latency, profile.accuracy
     level = acc_spec.ci_level
 
+    if rec.get("error"):
+        checks.append(Check("measurement", rec["error"].splitlines()[0][:300], "completes", "", False,
+                            "see the error; the profile's JSON has the subprocess's stderr tail"))
     checks.append(Check("runtime", rec["kind"], "onnx", "", rec["kind"] == "onnx",
                         "the robot runs onnxruntime only: export it (export.onnx_export) and quantize it"))
     size = rec["size"]["mb"]
     checks.append(Check(f"model file (budget {b.model_file_mb:g} MB less {b.detector_files_mb:g} MB of detector files;"
                         f" {rec['size']['mib']:.2f} MiB)", round(size, 4), round(b.classifier_mb, 4), "MB",
-                        size <= b.classifier_mb, "quantize to int8 (about 4x smaller) or prune channels"))
+                        bool(size <= b.classifier_mb), "quantize to int8 (about 4x smaller) or prune channels"))
     rss = rec.get("rss_peak_mb")
     checks.append(Check("peak RSS", None if rss is None else round(rss, 1), b.ram_mb, "MB",
                         rss is not None and rss <= b.ram_mb,

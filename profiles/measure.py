@@ -406,6 +406,20 @@ def _summarise_latency(raw: dict[str, Any], timings_path: Path) -> dict[str, Any
     return raw
 
 
+def failed_record(art, error: str) -> dict[str, Any]:
+    """The record of an artifact whose measurement failed: it fails the gate with the error as a violation."""
+    path = Path(art.path)
+    try:
+        size = file_size(path)
+    except Exception:  # an unreadable file: the error already says why
+        size = {"bytes": path.stat().st_size if path.exists() else 0, "mb": float("nan"), "mib": float("nan"),
+                "files": [path.name]}
+    return {"name": art.name, "stage": art.stage, "kind": path.suffix.lstrip("."), "path": str(path),
+            "sha256": art.sha256, "parent_sha256": art.parent_sha256, "lineage": art.lineage,
+            "preprocessing": art.preprocessing, "size": size, "params": art.metrics.get("params"),
+            "macs": art.metrics.get("macs"), "latency": {}, "rss_peak_mb": None, "error": error}
+
+
 def load_preds(path: str | Path) -> dict[str, np.ndarray]:
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}

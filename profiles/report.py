@@ -19,7 +19,7 @@ from ferry.io import atomic_path, write_bytes_atomic
 # ---------------------------------------------------------------------------------------------------------- pareto
 def _objectives(r: dict[str, Any], level: int = 98) -> tuple[float, float, float] | None:
     acc = r.get("accuracy")
-    if not acc:
+    if not acc or not r.get("latency", {}).get("face"):
         return None
     return (acc[f"ci{level}_low"], r["size"]["mb"], r["latency"]["face"]["p95_ms"])
 
@@ -73,7 +73,8 @@ def table(report: dict[str, Any]) -> str:
     for r in report["artifacts"]:
         a = r.get("accuracy") or {}
         t = r.get("vs_teacher")
-        f, fr = r["latency"]["face"], r["latency"]["frame"]
+        nan = {"median_ms": None, "p95_ms": None, "p99_ms": None}
+        f, fr = r["latency"].get("face", nan), r["latency"].get("frame", nan)
         v = r["verdict"]
         verdict = "**pass**" if v["verdict"] == "pass" else f"fail ({len(v['violations'])})"
         rows.append("| " + " | ".join([
@@ -84,8 +85,8 @@ def table(report: dict[str, Any]) -> str:
             (f"{t['diff']:+.4f} [{t[f'diff_ci{level}_low']:+.4f}, {t[f'diff_ci{level}_high']:+.4f}], "
              f"p={t['mcnemar_p']:.2g}") if t else ("reference" if r["stage"] == "teacher" else "—"),
             f"{r['size']['mb']:.3f} ({r['size']['mib']:.3f})", _si(r.get("params")), _si(r.get("macs")),
-            f"{f['median_ms']:.2f} / {f['p95_ms']:.2f} / {f['p99_ms']:.2f}", f"{fr['p95_ms']:.2f}",
-            f"{r['rss_peak_mb']:.0f}", "★" if r.get("pareto") else "", verdict]) + " |")
+            f"{_f(f['median_ms'], '.2f')} / {_f(f['p95_ms'], '.2f')} / {_f(f['p99_ms'], '.2f')}",
+            _f(fr["p95_ms"], ".2f"), _f(r.get("rss_peak_mb"), ".0f"), "★" if r.get("pareto") else "", verdict]) + " |")
     return "\n".join(rows)
 
 
@@ -125,6 +126,9 @@ def markdown(report: dict[str, Any], plots: dict[str, str]) -> str:
               "load s | host load (1 min) |", "|---|---|---|---|---|---|---|"]
     for r in report["artifacts"]:
         L = r["latency"]
+        if not L.get("face"):
+            lines.append(f"| `{r['name']}` | not measured: {r.get('error', '?').splitlines()[0][:120]} | | | | | |")
+            continue
         mo = L.get("face_model_only")
         lines.append(f"| `{r['name']}` | {L['face']['runs']} | [{L['face']['p95_ci95_low_ms']:.2f}, "
                      f"{L['face']['p95_ci95_high_ms']:.2f}] | {_f(mo and mo['p95_ms'], '.2f')} | "
@@ -181,7 +185,7 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
 
     level = report["profile"]["accuracy"]["ci_level"]
     floor = report["profile"]["accuracy"]["floor"]
-    recs = [r for r in report["artifacts"] if r.get("accuracy")]
+    recs = [r for r in report["artifacts"] if r.get("accuracy") and r["latency"].get("face")]
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     for r in recs:
         a = r["accuracy"]

@@ -76,7 +76,11 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
     arts = sorted(arts, key=lambda a: (len(a.lineage), a.name))  # teachers first, then their descendants
     records = []
     for art in tqdm(arts, desc="profile", unit="artifact", file=sys.stderr):
-        records.append(meas.measure(art, profile, data_dir, work))
+        try:
+            records.append(meas.measure(art, profile, data_dir, work))
+        except meas.MeasureError as e:  # one broken artifact must not hide the others' figures
+            log.error("profile: %s: %s", art.name, e)
+            records.append(meas.failed_record(art, str(e)))
     by_sha = {r["sha256"]: r for r in records}
     for r in records:
         a = next(x for x in arts if x.sha256 == r["sha256"])

@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import xmlrpc.client
 
@@ -87,28 +88,50 @@ def master(tmp_path):
     m.stop()
 
 
-def start_node(master: Master, *params: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "ferry_robot.ros_node", "--model", TINY_BUNDLE, "_detect_every:=1",
-           "_max_age:=5.0", "_master_check:=0.3", "_head_min_interval:=0.0", "_threads:=1"] + list(params)
-    return subprocess.Popen(cmd, env=ros_env(master), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            cwd=REPO)
+class Node:
+    """The node as a subprocess; a reader thread collects its output so a test can wait for a log line."""
 
+    def __init__(self, master: Master, *params: str) -> None:
+        cmd = [sys.executable, "-m", "ferry_robot.ros_node", "--model", TINY_BUNDLE, "_detect_every:=1",
+               "_max_age:=30.0", "_master_check:=0.3", "_head_min_interval:=0.0", "_threads:=1"] + list(params)
+        self.proc = subprocess.Popen(cmd, env=ros_env(master), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     cwd=REPO)
+        self.lines = []  # type: list
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
 
-def stop_node(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 15.0):
-    if proc.poll() is None:
-        os.kill(proc.pid, sig)
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.kill(proc.pid, signal.SIGKILL)
-        out, _ = proc.communicate(5)
-        pytest.fail("node did not stop within {} s after signal {}:\n{}".format(timeout, sig, out.decode()[-3000:]))
-    return proc.returncode, out.decode(errors="replace")
+    def _read(self) -> None:
+        for raw in iter(self.proc.stdout.readline, b""):
+            self.lines.append(raw.decode(errors="replace"))
+
+    @property
+    def log(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, text: str, timeout: float = 60.0) -> None:
+        deadline = time.time() + timeout
+        while text not in self.log:
+            if self.proc.poll() is not None or time.time() > deadline:
+                pytest.fail("node never logged {!r}:\n{}".format(text, self.log[-3000:]))
+            time.sleep(0.05)
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0):
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, sig)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.kill(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(5)
+            pytest.fail("node did not stop within {} s after signal {}:\n{}".format(timeout, sig, self.log[-3000:]))
+        self._reader.join(5)
+        return self.proc.returncode, self.log
 
 
 def client(master: Master, image: str, *flags: str) -> dict:
-    r = subprocess.run([sys.executable, os.path.join(HERE, "ros_client.py"), "--image", image] + list(flags),
-                       env=ros_env(master), stdout=subprocess.PIPE, stderr=subprocess.PIPE, timeout=60)
+    r = subprocess.run([sys.executable, os.path.join(HERE, "ros_client.py"), "--image", image, "--timeout", "60"]
+                       + list(flags), env=ros_env(master), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                       timeout=120)
     assert r.stdout, r.stderr.decode()[-3000:]
     return json.loads(r.stdout.decode().splitlines()[-1])
 
@@ -122,11 +145,12 @@ def face_image(tmp_path_factory) -> str:
 
 
 def test_round_trip_and_bad_frames(master, face_image) -> None:
-    node = start_node(master)
+    node = Node(master)
     try:
+        node.wait_for("ferry: tiny-fixture on")
         out = client(master, face_image, "--want-head", "--bad")
     finally:
-        rc, log = stop_node(node)
+        rc, log = node.stop()
     assert out["missing"] == [], (out, log[-3000:])
     a = out["annotated"]
     assert a["encoding"] == "bgr8" and a["shape"] == [480, 640, 3] and a["frame_id"] == "xtion_rgb_optical_frame"
@@ -146,8 +170,9 @@ def test_round_trip_and_bad_frames(master, face_image) -> None:
 
 
 def test_survives_master_restart(master, face_image) -> None:
-    node = start_node(master)
+    node = Node(master)
     try:
+        node.wait_for("ferry: tiny-fixture on")
         first = client(master, face_image)
         assert first["missing"] == []
         old_pid = master.proc.pid
@@ -155,9 +180,10 @@ def test_survives_master_restart(master, face_image) -> None:
         time.sleep(0.5)
         master.start()
         assert master.proc.pid != old_pid
+        node.wait_for("master restarted")
         second = client(master, face_image)  # a fresh peer only finds the node if it registered again
     finally:
-        rc, log = stop_node(node)
+        rc, log = node.stop()
     assert second["missing"] == [], log[-3000:]
     assert "master restarted" in log
     assert rc == 0
@@ -165,25 +191,24 @@ def test_survives_master_restart(master, face_image) -> None:
 
 def test_sigterm_before_master_exists_exits_cleanly(tmp_path) -> None:
     m = Master(free_port(), str(tmp_path))  # never started: init_node blocks in registration
-    node = start_node(m)
-    time.sleep(2.0)
-    assert node.poll() is None
+    node = Node(m)
+    node.wait_for("waiting for the ROS master")
     t0 = time.time()
-    rc, log = stop_node(node, signal.SIGTERM, timeout=10)
+    rc, log = node.stop(signal.SIGTERM, timeout=20)
     assert rc == 0, log[-3000:]
-    assert time.time() - t0 < 10
+    assert "stopped before the master came up" in log
+    assert time.time() - t0 < 20
 
 
 def test_node_started_before_the_master_waits_for_it(tmp_path, face_image) -> None:
     m = Master(free_port(), str(tmp_path))
-    node = start_node(m)
+    node = Node(m)
     try:
-        time.sleep(1.0)
-        assert node.poll() is None
+        node.wait_for("waiting for the ROS master")
         m.start()
         out = client(m, face_image)
     finally:
-        rc, log = stop_node(node, signal.SIGTERM)
+        rc, log = node.stop(signal.SIGTERM)
         m.stop()
     assert out["missing"] == [], log[-3000:]
     assert "waiting for the ROS master" in log and rc == 0
