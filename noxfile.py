@@ -14,7 +14,6 @@ ROOT = Path(__file__).parent
 ENV = ROOT / ".venv"
 PY = ENV / "bin" / "python"
 nox.options.sessions = ["tests"]
-nox.options.default_venv_backend = "none"
 DEBIAN_DIST = Path("/usr/lib/python3/dist-packages")
 
 
@@ -40,8 +39,32 @@ def _stage(session: nox.Session, module: str, *defaults: str) -> None:
 
 @nox.session(python=False)
 def tests(session: nox.Session) -> None:
-    """Run the fast test suite (add -m slow for the end-to-end tests)."""
+    """Run the test suite (add -m slow for the end-to-end tests), then the robot runtime's on Python 3.8."""
     session.run(_env(session), "-m", "pytest", *session.posargs, external=True, env={"PYTHONHASHSEED": "0"})
+    session.notify("robot38")
+
+
+def _py38() -> str:
+    """The robot's Python: $FERRY_PY38, else pyenv's newest 3.8.x, else whatever nox finds as 3.8."""
+    if os.environ.get("FERRY_PY38"):
+        return os.environ["FERRY_PY38"]
+    versions = Path(os.environ.get("PYENV_ROOT", str(Path.home() / ".pyenv"))) / "versions"
+    found = sorted(versions.glob("3.8.*/bin/python3.8"), key=lambda p: int(p.parts[-3].split(".")[2]))
+    return str(found[-1]) if found else "3.8"
+
+
+ROBOT_DEPS = ("numpy", "opencv-python-headless>=4.8,<5", "onnxruntime", "pytest>=8", "pytest-timeout>=2.3")
+
+
+@nox.session(python=_py38(), venv_backend="venv")
+def robot38(session: nox.Session) -> None:
+    """Run the robot runtime's tests on Python 3.8 (ROS Noetic) with numpy, opencv and onnxruntime only."""
+    session.install(*ROBOT_DEPS)
+    if (DEBIAN_DIST / "rospy").is_dir():  # Debian's rospy is pure Python: the ROS tests run on 3.8 too
+        site = session.run("python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])",
+                           silent=True).strip()
+        (Path(site) / "debian-ros.pth").write_text(str(DEBIAN_DIST) + "\n")
+    session.run("python", "tests/robot38_check.py", *session.posargs, env={"PYTHONHASHSEED": "0"})
 
 
 @nox.session(python=False)

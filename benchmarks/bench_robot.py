@@ -266,7 +266,7 @@ def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropP
 
 
 # ---------------------------------------------------------------------- report
-def write_report(path: str, r: Dict[str, Any]) -> None:
+def _latency_section(r: Dict[str, Any]) -> List[str]:
     L = []
     L.append("# Robot runtime benchmark")
     L.append("")
@@ -309,34 +309,52 @@ def write_report(path: str, r: Dict[str, Any]) -> None:
     L.append("")
     L.append("Targets (issue 6): ≥ 30 FPS with 4 faces, classifier ≤ 1 ms per face, RSS ≤ 150 MB.")
     L.append("")
-    L.append("## Crop policy: accuracy on Haar-found faces vs the original crops")
-    L.append("")
+    return L
+
+
+def write_report(path: str, r: Dict[str, Any]) -> None:
+    L = _latency_section(r) if r.get("latency") else []
+    C = []  # the crop-policy section
     cp = r.get("crop_policy")
+    C.append("## Crop policy: accuracy on Haar-found faces vs the original crops")
+    C.append("")
     if not cp:
-        L.append("Not run: {}.".format(r.get("crop_policy_note", "pass --crop-policy with a trained --model")))
+        C.append("Not run: {}.".format(r.get("crop_policy_note", "pass --crop-policy with a trained --model")))
     else:
+        C.append("Measured {} with `{}` ({}) — command: `{}`.".format(r["date"], r["crop_model_name"],
+                                                                     r["crop_model_note"], r["command"]))
+        C.append("")
         lo, hi = cp["acc_original_found_ci"]
-        L.append("{} FER2013 test faces pasted 4 per frame (100–150 px) into 640×480 frames; Haar found {} of {} "
+        C.append("{} FER2013 test faces pasted 4 per frame (100–150 px) into 640×480 frames; Haar found {} of {} "
                  "(recall {:.1%}). Accuracy on the original 48×48 crops: all faces {:.1%}, the faces Haar found "
                  "**{:.1%}** (95 % CI {:.1%}–{:.1%}, n={}). The same found faces, cropped from the Haar box:".format(
                      cp["n_faces"], cp["n_found"], cp["n_pasted"], cp["recall"], cp["acc_original_all"],
                      cp["acc_original_found"], lo, hi, cp["n_found"]))
-        L.append("")
-        L.append("| margin per side | shift down | accuracy (95 % CI) | Δ vs original crops (paired 95 % CI) |")
-        L.append("|---|---|---|---|")
+        C.append("")
+        C.append("| margin per side | shift down | accuracy (95 % CI) | Δ vs original crops (paired 95 % CI) |")
+        C.append("|---|---|---|---|")
         for p in cp["policies"]:
-            L.append("| {:+.2f} | {:+.2f} | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} … {:+.1%}) |".format(
+            C.append("| {:+.2f} | {:+.2f} | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} … {:+.1%}) |".format(
                 p["margin"], p["shift_y"], p["acc"], p["acc_ci"][0], p["acc_ci"][1], p["delta_vs_original"],
                 p["delta_ci"][0], p["delta_ci"][1]))
-        best = max(cp["policies"], key=lambda p: p["acc"])
-        L.append("")
-        L.append("Best: margin {:+.2f}, shift {:+.2f} ({:.1%} vs {:.1%} on the original crops).".format(
+        best = max(cp["policies"], key=lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"])))
+        C.append("")
+        C.append("Best (ties go to the smaller change): margin {:+.2f}, shift {:+.2f} ({:.1%} vs {:.1%} on the "
+                 "original crops).".format(
             best["margin"], best["shift_y"], best["acc"], cp["acc_original_found"]))
-    L.append("")
+    C.append("")
+    latency, crop = "\n".join(L), "\n".join(C)
+    old = open(path).read() if os.path.isfile(path) else ""
+    if "<!-- crop-policy -->" in old:
+        old_latency, old_crop = old.split("<!-- crop-policy -->", 1)
+        if not r.get("latency"):
+            latency = old_latency.rstrip("\n")
+        if not cp:
+            crop = old_crop.strip("\n")
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".partial"
     with open(tmp, "w") as f:
-        f.write("\n".join(L))
+        f.write(latency + "\n\n<!-- crop-policy -->\n" + crop + "\n")
     os.replace(tmp, path)
 
 
@@ -361,6 +379,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--clock", nargs="+", default=["wall", "cpu"], choices=["wall", "cpu"],
                    help="wall-clock on the pinned cores and/or single-thread CPU time")
     p.add_argument("--crop-policy", action="store_true", help="run the crop-policy accuracy comparison")
+    p.add_argument("--crop-model", help="trained bundle for --crop-policy and --screenshot (default: --model)")
+    p.add_argument("--skip-latency", action="store_true", help="keep the latency section of an existing report")
     p.add_argument("--per-class", type=int, default=150, help="FER2013 test faces per class for --crop-policy")
     p.add_argument("--margins", type=float, nargs="+", default=[-0.1, -0.05, 0.0, 0.05, 0.1, 0.2])
     p.add_argument("--shifts", type=float, nargs="+", default=[0.0, 0.05])
@@ -391,21 +411,26 @@ def main(argv: Optional[List[str]] = None) -> int:
               "load_note": args.load_note or "os.getloadavg() at start {}".format(
                   ", ".join("{:.2f}".format(v) for v in os.getloadavg()))}
     report["latency"] = []
-    for clock in args.clock:
+    for clock in ([] if args.skip_latency else args.clock):
         for every in args.every:
             report["latency"] += bench_latency(bundle, pool, args.faces, args.frames, args.warmup, args.threads,
                                                every, clock)
-    report["classifier_only"] = bench_classifier(bundle, args.threads)
+    if not args.skip_latency:
+        report["classifier_only"] = bench_classifier(bundle, args.threads)
+    crop_bundle, crop_timing_only = (load_bundle(args.crop_model), False) if args.crop_model else (bundle,
+                                                                                                   timing_only)
+    report["crop_model_name"] = crop_bundle.name
+    report["crop_model_note"] = json.dumps(crop_bundle.manifest.get("metrics", {}))[:200]
     if args.crop_policy:
-        if timing_only:
-            report["crop_policy_note"] = "the timing-only model is untrained; pass --model with a trained bundle"
+        if crop_timing_only:
+            report["crop_policy_note"] = "the timing-only model is untrained; pass --crop-model with a trained bundle"
         else:
             pols = [CropPolicy(margin=m, shift_y=s) for s in args.shifts for m in args.margins]
-            report["crop_policy"] = crop_policy(bundle, root, args.per_class, pols, args.threads)
+            report["crop_policy"] = crop_policy(crop_bundle, root, args.per_class, pols, args.threads)
     else:
         report["crop_policy_note"] = "this run did not pass --crop-policy"
     if args.screenshot:
-        screenshot(bundle, pool, args.screenshot, args.threads)
+        screenshot(crop_bundle, pool, args.screenshot, args.threads)
     report["peak_rss_mb"] = peak_rss_mb()
     write_report(args.out, report)
     print(json.dumps(report, default=float))

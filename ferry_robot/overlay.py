@@ -148,7 +148,7 @@ class Renderer:
             if px < 0 or py < 0 or px + pw > W or py + ph > H:
                 cost += 1e6  # leaves the frame: clamp only if nothing else fits
                 px, py = max(0, min(W - pw, px)), max(0, min(H - ph, py))
-            for ax, ay, aw, ah in list(avoid) + [(x, y, w, h)]:
+            for ax, ay, aw, ah in list(avoid) + [(x, y - 24, w, h + 24)]:  # own box and its tag
                 ix = max(0, min(px + pw, ax + aw) - max(px, ax))
                 iy = max(0, min(py + ph, ay + ah) - max(py, ay))
                 cost += ix * iy

@@ -289,6 +289,10 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
     if done:
         k = done[-1]
         step_card = checkpoint.read_card(work / f"step{k}.safetensors")
+        run_id = json.loads(json.dumps({"config": asdict(cfg), "src": src.sha256}))
+        if step_card.get("run") != run_id:
+            raise PruneError(f"{work}: step checkpoints belong to another run (config or source differ); delete "
+                             f"{work} or pick another out_dir to start afresh")
         new = [list(h) for h in step_card[PRUNING_KEY]["history"][len(base_history):]]
         pruner.DG.load_pruning_history(new)  # replays only this run's steps (src's own history is applied)
         pruner.DG._pruning_history = [list(h) for h in _history_json(base_history)] + new
@@ -326,7 +330,8 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
         history_rows.append(row)
         model = model.to(memory_format=torch.contiguous_format)
         checkpoint.save_model(work / f"step{k}.safetensors", model,
-                              pruned_card(card, model, pruner.pruning_history(), shape, {"steps": history_rows}))
+                              pruned_card(card, model, pruner.pruning_history(), shape,
+                                          {"steps": history_rows, "run": {"config": asdict(cfg), "src": src.sha256}}))
         log.info("prune step %d/%d: params %d, val_acc %.4f", k, cfg.steps, params_k, row["val_acc"])
 
     model = model.to(memory_format=torch.contiguous_format).eval()

@@ -351,14 +351,18 @@ def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path) -> 
     tag = f"{art.name}-{art.sha256[:12]}".replace("/", "_")
     rec: dict[str, Any] = {"name": art.name, "stage": art.stage, "kind": kind, "path": str(path),
                            "sha256": art.sha256, "parent_sha256": art.parent_sha256, "lineage": art.lineage,
-                           "preprocessing": art.preprocessing, "size": file_size(path)}
+                           "preprocessing": art.preprocessing}
     counts = {k: art.metrics[k] for k in ("params", "macs") if isinstance(art.metrics.get(k), (int, float))}
     source = "record"
-    if kind == "onnx":
-        rec["io"] = onnx_io(path)
-        if len(counts) < 2:
-            counts = {**onnx_counts(path), **counts}
-            source = "onnx graph" if not counts.keys() & art.metrics.keys() else "record + onnx graph"
+    try:
+        rec["size"] = file_size(path)
+        if kind == "onnx":
+            rec["io"] = onnx_io(path)
+            if len(counts) < 2:
+                counts = {**onnx_counts(path), **counts}
+                source = "onnx graph" if not counts.keys() & art.metrics.keys() else "record + onnx graph"
+    except Exception as e:  # protobuf/onnx raise their own types for a corrupt file
+        raise MeasureError(f"{path}: cannot read the model ({type(e).__name__}: {e})") from e
     rec["params"], rec["macs"] = counts.get("params"), counts.get("macs")
     rec["counts_source"] = source if counts else None
     m = profile.measure

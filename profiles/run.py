@@ -68,7 +68,7 @@ def with_references(arts: list[Artifact], index: list[Artifact]) -> list[Artifac
 
 
 def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Path | None, out_dir: Path,
-                      profile_path: Path | None = None) -> dict[str, Any]:
+                      profile_path: Path | None = None, command: str | None = None) -> dict[str, Any]:
     """Measure, pair and gate every artifact; returns the report dict (also written as OUT/profile.json)."""
     from tqdm import tqdm
 
@@ -110,7 +110,7 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
                     "sha256": sha256_file(profile_path) if profile_path else None, **profile.to_dict()},
         "data": str(data_dir) if data_dir else None,
         "host": meas.host_info(profile.cpu.cores),
-        "command": " ".join(["python -m profiles.run", *sys.argv[1:]]) if sys.argv else None,
+        "command": command,
         "artifacts": records,
         "release_candidate": None if chosen is None else {"name": chosen["name"], "sha256": chosen["sha256"],
                                                           "path": chosen["path"]},
@@ -150,7 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_references:
         arts = with_references(arts, index)
     out = Path(args.out)
-    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile))
+    import shlex
+
+    command = "python -m profiles.run " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command)
     from profiles.report import write_report
 
     paths = write_report(report, out)

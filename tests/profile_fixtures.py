@@ -109,8 +109,6 @@ def make_chain(root: Path, fer_dir: Path, student_shift: float = 9.0) -> dict[st
 
 
 # ---------------------------------------------------------------------------------------------------------- pytest
-import os  # noqa: E402
-
 import pytest  # noqa: E402
 
 FAST_PROFILE = """
@@ -149,25 +147,30 @@ def write_profile(path: Path, floor: float = 0.45, drop: float = 0.35) -> Path:
     return path
 
 
+# Session fixtures imported by several test modules: pytest would build them once per importing module, so each
+# memoises its result here (one build per session; the tmp_path_factory folders live for the whole session).
+_MEMO: dict[str, object] = {}
+
+
 @pytest.fixture(scope="session")
 def fer_dir(tmp_path_factory) -> Path:
-    old = os.environ.get("FERRY_CACHE_DIR")
-    os.environ["FERRY_CACHE_DIR"] = str(tmp_path_factory.mktemp("ferry-cache"))
-    yield make_fer_dir(tmp_path_factory.mktemp("fer"))
-    if old is None:
-        os.environ.pop("FERRY_CACHE_DIR", None)
-    else:
-        os.environ["FERRY_CACHE_DIR"] = old
+    if "fer_dir" not in _MEMO:
+        _MEMO["fer_dir"] = make_fer_dir(tmp_path_factory.mktemp("fer"))
+    return _MEMO["fer_dir"]
 
 
 @pytest.fixture(scope="session")
 def chain(tmp_path_factory, fer_dir) -> dict[str, Artifact]:
-    return make_chain(tmp_path_factory.mktemp("artifacts"), fer_dir)
+    if "chain" not in _MEMO:
+        _MEMO["chain"] = make_chain(tmp_path_factory.mktemp("artifacts"), fer_dir)
+    return _MEMO["chain"]
 
 
 @pytest.fixture(scope="session")
 def profiled(tmp_path_factory, fer_dir, chain) -> dict:
     """profiles.run over the fixture chain with a fast profile: (exit code, report dict, out dir, profile path)."""
+    if "profiled" in _MEMO:
+        return _MEMO["profiled"]
     import json
 
     from profiles import run
@@ -177,4 +180,6 @@ def profiled(tmp_path_factory, fer_dir, chain) -> dict:
     root = chain["teacher"].path.parent
     rc = run.main([str(chain["int8"].path), "--profile", str(prof), "--data", str(fer_dir), "--search", str(root),
                    "--out", str(out)])
-    return {"rc": rc, "report": json.loads((out / "profile.json").read_text()), "out": out, "profile": prof}
+    _MEMO["profiled"] = {"rc": rc, "report": json.loads((out / "profile.json").read_text()), "out": out,
+                         "profile": prof}
+    return _MEMO["profiled"]

@@ -37,15 +37,27 @@ def fer_faces(per_class: int = 12) -> list:
     return _CACHE[key]
 
 
-def detectable_face(side: int = 140) -> np.ndarray:
-    """A FER2013 test crop the Haar cascade finds when pasted alone at ``side`` px (deterministic choice)."""
+# every placement the tests use: a face chosen here is found by the cascade at all of them
+PLACES = [((200 + dx, 150), 140) for dx in range(0, 31, 2)] + [((300, 120), 144), ((430, 60), 140)]
+
+
+def detectable_face() -> np.ndarray:
+    """A FER2013 test crop the Haar cascade finds at every placement in PLACES (deterministic choice)."""
+    if "face" in _CACHE:
+        return _CACHE["face"]
     det = FaceDetector(DetectConfig())
     for crop, _label, _key in fer_faces():
-        frame, box = single_face_frame(crop, (250, 170), side)
-        found = det.detect(frame)
-        if len(found) == 1 and iou(found[0], box) > 0.6:
+        ok = True
+        for xy, side in PLACES:
+            frame, box = single_face_frame(crop, xy, side)
+            found = det.detect(frame)
+            if len(found) != 1 or iou(found[0], box) < 0.6:
+                ok = False
+                break
+        if ok:
+            _CACHE["face"] = crop
             return crop
-    pytest.skip("no FER2013 test face was found by the cascade")  # pragma: no cover
+    pytest.skip("no FER2013 test face was found by the cascade at every test placement")  # pragma: no cover
 
 
 def single_face_frame(crop: np.ndarray, xy: Tuple[int, int], side: int = 140,

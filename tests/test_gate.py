@@ -160,3 +160,23 @@ def test_bad_profile_exits_2(tmp_path, chain):
     p = tmp_path / "bad.toml"
     p.write_text('name = "x"\n[cpu]\ncorez = 2\n')
     assert run.main([str(chain["student"].path), "--profile", str(p), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_broken_artifact_fails_alone(tmp_path, chain, fer_dir):
+    """A model that cannot be measured gets a failing verdict naming the error; the others are still measured."""
+    from models.artifact import Artifact
+
+    bad_path = tmp_path / "broken.onnx"
+    bad_path.write_bytes(b"not an onnx graph")
+    bad = Artifact.create(name="broken", stage="int8", path=bad_path, config={}, preprocessing=chain["int8"].preprocessing)
+    bad.save()
+    out = tmp_path / "out"
+    prof = write_profile(tmp_path / "p.toml")
+    rc = run.main([str(bad_path), str(chain["teacher"].path), "--profile", str(prof), "--data", str(fer_dir),
+                   "--out", str(out), "--no-references"])
+    rep = json.loads((out / "profile.json").read_text())
+    by = {r["name"]: r for r in rep["artifacts"]}
+    assert rc == 0 and by["fixture_teacher"]["verdict"]["verdict"] == "pass"
+    v = by["broken"]["verdict"]
+    assert v["verdict"] == "fail" and v["violations"][0]["check"] == "measurement"
+    assert "broken" in (out / "profile.md").read_text()

@@ -84,6 +84,9 @@ def test_prune_kd_shrinks_reloads_and_resumes(tmp_path, data, src):
     # rerun: both steps are checkpointed, so nothing is pruned twice and the widths are the same
     again = P.prune(src, cfg, tmp_path / "pruned", prepared=data)
     assert again.metrics["widths"] == widths
+    # ... but a changed recipe never silently continues the old run's steps
+    with pytest.raises(P.PruneError, match="another run"):
+        P.prune(src, _cfg(ratio=0.25, cache_dir=str(tmp_path / "logits")), tmp_path / "pruned", prepared=data)
 
 
 def test_prune_taylor_without_recovery(tmp_path, data, src):

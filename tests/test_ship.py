@@ -239,11 +239,11 @@ def test_ssh_kill_mid_transfer_keeps_previous(sshd, tmp_path, two_bundles):
     dest = tmp_path / "robot"
     cfg = str(sshd["config"])
     first = ship(b1, f"robot:{dest}", ShipConfig(ssh_config=cfg))
-    # 3 MB at 2000 Kbit/s takes ~12 s: kill the whole ship (python, ssh, scp) once the upload is under way
+    # 3 MB at 800 Kbit/s takes ~30 s: kill the whole ship (python, ssh, scp) once the upload is under way
     proc = subprocess.Popen([sys.executable, "-m", "export.ship", "--to", f"robot:{dest}", "--bundle", str(big),
-                             "--ssh-config", cfg, "--bwlimit", "2000"], cwd=REPO, start_new_session=True,
+                             "--ssh-config", cfg, "--bwlimit", "800"], cwd=REPO, start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.time() + 20
+    deadline = time.time() + 120  # generous: a loaded CI machine starts python slowly
     staged = None
     while time.time() < deadline and proc.poll() is None:
         hits = list((dest / ".staging").glob("fer-big-*/model.onnx"))
