@@ -89,3 +89,21 @@ def teacher(session: nox.Session) -> None:
 def distill(session: nox.Session) -> None:
     """Run a recipe end to end: teacher (if missing) → distill → prune → export → quantize."""
     _stage(session, "ferry.pipeline")
+
+
+@nox.session(python=False)
+def prune(session: nox.Session) -> None:
+    """Prune a model (Torch-Pruning DepGraph + KD recovery), resumable: -- --src X --out DIR [--set ratio=0.5]."""
+    _stage(session, "optimize.prune")
+
+
+@nox.session(python=False)
+def export(session: nox.Session) -> None:
+    """Export a checkpoint to ONNX with checker + parity on real faces: -- --src X --out DIR."""
+    _stage(session, "export.onnx_export")
+
+
+@nox.session(python=False)
+def quantize(session: nox.Session) -> None:
+    """Quantize an ONNX artifact to int8 (ORT static QDQ, calibrated): -- --src X.onnx --out DIR."""
+    _stage(session, "export.quantize")

@@ -15,7 +15,9 @@ class ConfigError(ValueError):
     """A config file or override is invalid (names the key, the file and what is allowed)."""
 
 
-def from_dict(cls: type[T], d: dict[str, Any], where: str = "config") -> T:
+def from_dict(cls: type[T], d: dict[str, Any], where: str = "config", base: Any = None) -> T:
+    """Build ``cls`` from a (TOML) dict. Keys not given keep ``base``'s values, else the field's default — for a
+    nested table that is the parent's default for it (its ``default_factory``), not the nested class's own."""
     if not isinstance(d, dict):
         raise ConfigError(f"{where}: expected a table for {cls.__name__}, got {type(d).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
@@ -27,11 +29,14 @@ def from_dict(cls: type[T], d: dict[str, Any], where: str = "config") -> T:
     for k, v in d.items():
         t = hints[k]
         if dataclasses.is_dataclass(t):
-            kwargs[k] = from_dict(t, v, f"{where}.{k}")
+            f = fields[k]
+            sub_base = getattr(base, k) if base is not None else (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+            kwargs[k] = from_dict(t, v, f"{where}.{k}", base=sub_base)
         else:
             kwargs[k] = _coerce(t, v, f"{where}.{k}")
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from e
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ferry import config as cfgio
+from ferry.splits import resolve_source
 from models.artifact import Artifact
 from optimize.distill import DistillConfig, distill
 from optimize.teacher import TeacherConfig, setup_logging, train_teacher
@@ -55,6 +56,9 @@ def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
 def run(recipe: Recipe) -> dict[str, Artifact]:
     out = Path(recipe.out_dir)
     arts: dict[str, Artifact] = {}
+    # resolve the data once (loud banner when it is the embedded default) and hand it to every stage
+    source, _embedded = resolve_source(recipe.distill.data)
+    recipe = recipe.with_data(str(source))
     tck = Path(recipe.teacher_checkpoint) if recipe.teacher_checkpoint else None
     if tck is not None and tck.exists():
         arts["teacher"] = Artifact.load(tck)
@@ -66,14 +70,28 @@ def run(recipe: Recipe) -> dict[str, Artifact]:
     last = arts["teacher"]
     if "distill" in recipe.stages:
         last = arts["distill"] = distill(last, recipe.distill, out / "student")
+    defaults = {  # what the later stages inherit from the recipe unless their table says otherwise
+        "prune": {"data": {"source": str(source)}, "cache_epochs": recipe.distill.cache_epochs or
+                  recipe.distill.loop.epochs},
+        "export": {"parity_source": str(source)},
+        "quantize": {"calib_source": str(source)},
+    }
     for stage in ("prune", "export", "quantize"):
         if stage not in recipe.stages:
             continue
-        last = arts[stage] = _run_optional(stage, last, getattr(recipe, stage), out, arts["teacher"])
+        cfg = _merge(defaults[stage], getattr(recipe, stage))
+        last = arts[stage] = _run_optional(stage, last, cfg, out, arts["teacher"])
     summary = {k: {"path": str(a.path), "sha256": a.sha256[:12],
                    "test_accuracy": a.metrics.get("test", {}).get("accuracy")} for k, a in arts.items()}
     log.info("pipeline: done: %s", json.dumps(summary))
     return arts
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def _run_optional(stage: str, src: Artifact, cfg_dict: dict[str, Any], out: Path, teacher: Artifact) -> Artifact:

@@ -79,6 +79,10 @@ def build_from_card(card: dict[str, Any]) -> nn.Module:
 def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     """Rebuild the model described by a ferry checkpoint and load its weights (eval mode)."""
     card = read_card(path)
+    if "pruning" in card:  # a pruned net: rebuilt by replaying its recorded pruning on the registry model
+        from optimize.prune import load_pruned
+
+        return load_pruned(path)
     model = build_from_card(card)
     missing, unexpected = model.load_state_dict(load_state(path), strict=False)
     if missing or unexpected:

@@ -35,8 +35,21 @@ def test_overrides_and_shipped_recipes_parse() -> None:
     root = Path(__file__).resolve().parents[1] / "recipes"
     r = load_recipe(root / "default.toml")
     assert isinstance(r, Recipe) and r.distill.student.arch == "fer_vgg"
+    from optimize.prune import PruneConfig
+
     for f in root.glob("*.toml"):
         if f.name.startswith("teacher"):
             cfgio.load_toml(TeacherConfig, f)
+        elif f.name.startswith("prune"):
+            cfgio.load_toml(PruneConfig, f)
         else:
             load_recipe(f)
+
+
+def test_partial_nested_table_keeps_the_parents_defaults() -> None:
+    from optimize.distill import DistillConfig
+
+    default = DistillConfig()
+    cfg = cfgio.from_dict(DistillConfig, {"student": {"mean": 0.4}})
+    assert cfg.student.mean == 0.4
+    assert cfg.student.model_kwargs == default.student.model_kwargs  # not ModelConfig's own empty default
