@@ -107,3 +107,21 @@ def export(session: nox.Session) -> None:
 def quantize(session: nox.Session) -> None:
     """Quantize an ONNX artifact to int8 (ORT static QDQ, calibrated): -- --src X.onnx --out DIR."""
     _stage(session, "export.quantize")
+
+
+@nox.session(python=False)
+def profile(session: nox.Session) -> None:
+    """Measure every artifact against a robot profile (size, 2-core latency, RSS, accuracy + CI) and gate it."""
+    _stage(session, "profiles.run")
+
+
+@nox.session(python=False)
+def release(session: nox.Session) -> None:
+    """Write the release bundle (model.onnx + manifest.json) of the best artifact that passed the gate."""
+    _stage(session, "export.release")
+
+
+@nox.session(python=False)
+def ship(session: nox.Session) -> None:
+    """Ship a release bundle to DEST (folder or user@host:path over ssh); --rollback to go back."""
+    _stage(session, "export.ship")
