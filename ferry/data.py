@@ -142,6 +142,7 @@ def load_folder(root: str | os.PathLike, *, subdirs: tuple[str, ...] = ("train",
     cached = _cache_get(cache_dir, digest)
     if cached is not None:
         log.info("data: %s: %d images from cache %s", root, len(cached), digest[:12])
+        cached.source = str(root)  # same bytes may have been cached from another copy of the data
         return cached
     with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
         decoded = list(tqdm(pool.map(lambda b: _decode(b, size), blobs, chunksize=256), total=len(blobs),
@@ -174,6 +175,7 @@ def load_csv(path: str | os.PathLike, *, cache_dir: Path | None = None, size: tu
     digest = hashlib.sha256(f"ferry-csv-v{CACHE_VERSION}:{size}".encode() + raw).hexdigest()
     cached = _cache_get(cache_dir, digest)
     if cached is not None:
+        cached.source = str(path)
         return cached
     n_pix = size[0] * size[1]
     reader = csv.reader(raw.decode("utf-8-sig").splitlines())
