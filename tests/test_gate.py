@@ -53,18 +53,19 @@ def test_passing_record():
 def test_every_violation_listed_with_observed_limit_and_suggestion():
     r = record(size__mb=160.0, rss_peak_mb=900.0, latency__face__p95_ms=40.0, latency__frame__p95_ms=120.0,
                accuracy__ci98_low=0.55)
-    r["accuracy"]["per_class"]["disgust"]["recall"] = 0.10
+    # 6/56 disgust faces: even the upper end of the 98 % CI is below the 0.25 floor (tiago_pp gates on ci_high)
+    r["accuracy"]["per_class"]["disgust"].update(recall=6 / 56, ci_low=0.040, ci_high=0.245)
     v = gate.gate(r, TIAGO, pair(-0.05, -0.065), pair(-0.03, -0.04), teacher_expected=True, parent_expected=True)
     assert not v.passed
     bad = {c.check.split(" (")[0]: c for c in v.violations}
     assert set(bad) == {"model file", "peak RSS", "latency per face, batch 1, p95", "latency per frame, 4 faces, p95",
-                        "accuracy 98% CI lower bound", "recall disgust", "paired drop vs teacher",
+                        "accuracy 98% CI lower bound", "recall disgust 98% CI ci_high", "paired drop vs teacher",
                         "paired drop vs parent"}
     assert bad["model file"].observed == 160.0 and bad["model file"].limit == pytest.approx(149.07)
     assert bad["latency per face, batch 1, p95"].limit == 15.0
     assert bad["paired drop vs teacher"].observed == pytest.approx(0.065)  # upper bound of the drop
     assert bad["paired drop vs teacher"].limit == 0.03
-    assert "n=56" in bad["recall disgust"].check
+    assert "n=56" in bad["recall disgust 98% CI ci_high"].check
     assert all(c.suggestion for c in v.violations)
     text = v.summary()
     assert "observed 160 MB, limit 149.1 MB" in text and "quantize" in text
