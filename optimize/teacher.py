@@ -142,15 +142,9 @@ def hardware() -> dict[str, Any]:
     import os
     import platform
 
-    model_name, flags = "unknown", []
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and model_name == "unknown":
-                model_name = line.split(":", 1)[1].strip()
-            if line.startswith("flags") and not flags:
-                flags = line.split(":", 1)[1].split()
-    except OSError:
-        pass
+    from ferry.hostinfo import cpu_model_and_flags
+
+    model_name, flags = cpu_model_and_flags()
     isa = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16") if f in flags]
     return {"cpu": model_name, "isa": isa, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
             "machine": platform.machine()}

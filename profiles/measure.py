@@ -46,15 +46,9 @@ def host_info(cores: int | None = None) -> dict[str, Any]:
 
     Read from /proc/cpuinfo (not ``optimize.teacher.hardware``, which imports torch: the latency worker must not).
     """
-    model, flags = "unknown", []
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and model == "unknown":
-                model = line.split(":", 1)[1].strip()
-            if line.startswith("flags") and not flags:
-                flags = line.split(":", 1)[1].split()
-    except OSError:
-        pass
+    from ferry.hostinfo import cpu_model_and_flags
+
+    model, flags = cpu_model_and_flags()
     try:
         affinity = sorted(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
