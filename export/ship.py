@@ -22,7 +22,6 @@ the robot on its previous release; stale staging folders are removed by the next
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import os
@@ -36,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ferry.io import sha256_file
 from ferry_robot.bundle import MANIFEST, BundleError, load_bundle
 
 log = logging.getLogger(__name__)
@@ -137,14 +137,6 @@ class ShipConfig:
         return (["-F", self.ssh_config] if self.ssh_config else []) + opts
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _remote(target: Target, cfg: ShipConfig, *args: str) -> dict[str, Any]:
     if target.host is None:
         cmd = ["sh", "-c", REMOTE_SH, "ferry-ship", *args]
@@ -188,7 +180,7 @@ def ship(bundle_dir: str | Path, dest: str, cfg: ShipConfig = ShipConfig()) -> d
         raise ShipError(f"refusing to ship an invalid bundle: {e}") from e
     root = Path(b.root)
     files = [Path(b.model_path), root / MANIFEST]
-    sums = {f.name: _sha256(f) for f in files}
+    sums = {f.name: sha256_file(f) for f in files}
     if sums[Path(b.model_path).name] != b.manifest["model"]["sha256"]:
         raise ShipError(f"{bundle_dir}: model changed while reading it")
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", b.name)

@@ -33,7 +33,8 @@ from ferry_robot.preprocess import Preprocess
 from models import checkpoint
 from models.artifact import Artifact
 from optimize import augment, trainer
-from optimize.teacher import ModelConfig, card_for, config_from_args, evaluate_split, hardware, setup_logging
+from optimize.teacher import (ModelConfig, card_for, config_from_args, evaluate_split, hardware, setup_logging,
+                              summary_json)
 
 log = logging.getLogger(__name__)
 
@@ -271,8 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_from_args(DistillConfig, args.config, args.set)
     art = distill(Artifact.load(args.teacher), cfg, Path(args.out))
     if art is not None:
-        print(json.dumps({"artifact": str(art.record_path), "test": {k: art.metrics["test"][k] for k in
-                                                                       ("n", "accuracy", "ci98_low", "ci98_high")}}))
+        print(summary_json(art))
     return 0
 
 

@@ -162,6 +162,12 @@ def config_from_args(cls: type, path: str | None, overrides: list[str]) -> Any:
     return cfgio.from_dict(cls, cfgio.apply_overrides(d, overrides), path or "defaults")
 
 
+def summary_json(art: Artifact) -> str:
+    """The stage's last stdout line: the record's path and its PublicTest accuracy with the 98 % CI."""
+    return json.dumps({"artifact": str(art.record_path),
+                       "test": {k: art.metrics["test"][k] for k in ("n", "accuracy", "ci98_low", "ci98_high")}})
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ferry-teacher", description="Train a FER2013 teacher (resumable).")
     ap.add_argument("--config", help="TOML with [model] [data] [loop] [aug] tables (see recipes/)")
@@ -172,8 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_from_args(TeacherConfig, args.config, args.set)
     art = train_teacher(cfg, Path(args.out))
     if art is not None:
-        print(json.dumps({"artifact": str(art.record_path), "test": {k: art.metrics["test"][k] for k in
-                                                                       ("n", "accuracy", "ci98_low", "ci98_high")}}))
+        print(summary_json(art))
     return 0
 
 
