@@ -22,7 +22,7 @@ from models import checkpoint, registry
 from models.artifact import Artifact
 from optimize import augment, trainer
 from optimize.distill import LogitCache, online_loss_fn
-from optimize.teacher import hardware
+from ferry.hostinfo import hardware
 
 
 def _teacher(tmp: Path, path: str | None) -> Artifact:

@@ -1,7 +1,10 @@
-"""Robot runtime benchmark: end-to-end frame latency at 640x480 with 1, 2 and 4 faces on 2 cores, and the
-crop-policy accuracy comparison. Writes docs/bench/robot.md (and prints JSON on stdout).
+"""Robot runtime benchmark: end-to-end frame latency at 640x480 with 1, 2 and 4 faces on 2 cores per detector
+(the frame budget: p95 <= 33 ms with 4 faces, detecting on every frame), Haar vs YuNet recall / false positives /
+time on the same composed frames, the crop-policy accuracy comparison, and alignment's accuracy effect on upright and
+rotated faces. Writes docs/bench/robot.md (and prints JSON on stdout).
 
-    nice -n 15 .venv/bin/python benchmarks/bench_robot.py [--model BUNDLE] [--crop-policy] [--screenshot PNG]
+    nice -n 15 .venv/bin/python benchmarks/bench_robot.py [--model BUNDLE] [--detectors yunet haar]
+        [--detect-widths 320 640] [--detection] [--crop-policy] [--alignment] [--screenshot PNG]
 
 Latency: frames are composed from real FER2013 test faces (``FER2013_DIR``) that the cascade finds, so every frame
 carries exactly 1, 2 or 4 detected faces; the process is pinned to 2 cores (os.sched_setaffinity), ONNX Runtime
@@ -12,9 +15,16 @@ preprocess -> one classifier batch -> smoothing -> render); medians and p95 over
 Without ``--model`` the committed release bundle (models/release/current) is used; when there is none a
 *timing-only* untrained CNN of student size is exported in a subprocess (torch) and every number is labelled so.
 
-Crop policy (``--crop-policy``, needs a trained model): faces are pasted 4 per frame, found by Haar and matched to
-their true boxes by IoU; for the faces Haar found, accuracy on the original 48x48 crops is compared (paired) with
-accuracy on the crops the runtime takes from the Haar box under each margin / vertical shift.
+Detectors (``--detection``): the same composed frames (4 FER2013 test faces each, 100-150 px) through each detector
+and detection width: recall and false positives against the pasted boxes (IoU >= 0.3), detection time median / p95.
+
+Crop policy (``--crop-policy``, needs a trained model): faces are pasted 4 per frame, found by ``--crop-detector``
+(default haar) and matched to their true boxes by IoU; for the faces found, accuracy on the original 48x48 crops is
+compared (paired) with accuracy on the crops the runtime takes from the detector's box under each margin / shift.
+
+Alignment (``--alignment``, needs a trained model): faces pasted upright and rotated by a random +-15..30 degrees,
+found by YuNet; for the faces found, accuracy with alignment off vs on (paired bootstrap CI of the difference), and
+the original crops' accuracy for reference. Alignment becomes the default only if this shows it helps.
 """
 
 from __future__ import annotations
@@ -40,9 +50,11 @@ sys.path.insert(0, REPO)
 from ferry_robot import LABELS  # noqa: E402
 from ferry_robot.bundle import load_bundle  # noqa: E402
 from ferry_robot.compose import compose_frame, fer_dir, load_faces  # noqa: E402
-from ferry_robot.crop import CropPolicy  # noqa: E402
-from ferry_robot.detect import DetectConfig, FaceDetector, iou  # noqa: E402
-from ferry_robot.pipeline import Pipeline  # noqa: E402
+from ferry_robot.crop import CropPolicy, eye_angle  # noqa: E402
+from ferry_robot.detect import DetectConfig, FaceDetector, HaarDetector, iou, make_detector  # noqa: E402
+from ferry_robot.pipeline import Pipeline, detect_config  # noqa: E402
+
+BUDGET_MS = 33.0  # issue 11: p95 end to end at 640x480, 4 faces, detecting on every frame (30 FPS)
 
 TIMING_MODEL = r'''
 import sys, torch, hashlib, json, os
@@ -135,7 +147,7 @@ def resolve_model(arg: Optional[str], tmp: str) -> Tuple[str, bool]:
 
 def detectable_faces(faces: List[Any], need: int, side: int = 120) -> List[Any]:
     """FER2013 crops that the cascade finds when pasted alone (so composed frames have a known face count)."""
-    det = FaceDetector(DetectConfig())
+    det = HaarDetector()
     rng = np.random.RandomState(0)
     out = []
     for crop, label, key in faces:
@@ -148,8 +160,10 @@ def detectable_faces(faces: List[Any], need: int, side: int = 120) -> List[Any]:
     return out
 
 
-def frames_with(faces: List[Any], n: int, count: int, seed: int) -> List[np.ndarray]:
-    det = FaceDetector(DetectConfig())
+def frames_with(faces: List[Any], n: int, count: int, seed: int, det: Optional[FaceDetector] = None
+                ) -> List[np.ndarray]:
+    """``count`` composed frames in which ``det`` (default Haar) finds exactly ``n`` faces."""
+    det = det or HaarDetector()
     rng = np.random.RandomState(seed)
     frames = []
     tries = 0
@@ -166,18 +180,23 @@ def frames_with(faces: List[Any], n: int, count: int, seed: int) -> List[np.ndar
 
 # ---------------------------------------------------------------------- latency
 def bench_latency(bundle: Any, faces: List[Any], counts: Sequence[int], n_frames: int, warmup: int, threads: int,
-                  every: int, clock: str = "wall") -> List[Dict[str, Any]]:
+                  every: int, clock: str = "wall", detector: str = "yunet", width: Optional[int] = None
+                  ) -> List[Dict[str, Any]]:
     """clock 'wall': perf_counter on the pinned cores; 'cpu': thread_time with 1 ORT and 1 OpenCV thread, i.e. the
-    CPU cost of a frame on one core, which does not depend on what else runs on the machine."""
+    CPU cost of a frame on one core, which does not depend on what else runs on the machine. ``detector`` /
+    ``width``: the face detector and its detection width (None: the bundle's / the default)."""
     rows = []
     cv2_threads = cv2.getNumThreads()
     if clock == "cpu":
         cv2.setNumThreads(1)
         threads = 1
+    over = {"every": every} if width is None else {"every": every, "detect_width": width}
+    cfg = detect_config(bundle, detector, **over)
     for n in counts:
-        frames = frames_with(faces, n, 6, seed=100 + n)
-        pipe = Pipeline.from_bundle(bundle, threads=threads, detect=DetectConfig(every=every),
+        frames = frames_with(faces, n, 6, seed=100 + n, det=make_detector(cfg))
+        pipe = Pipeline.from_bundle(bundle, threads=threads, detect=cfg,
                                     clock=time.thread_time if clock == "cpu" else time.perf_counter)
+        pipe.warmup(frames[0].shape)
         stages = {k: [] for k in ("detect", "preprocess", "classify", "render", "total")}  # type: Dict[str, List]
         found = []
         for i in range(warmup + n_frames):
@@ -187,15 +206,17 @@ def bench_latency(bundle: Any, faces: List[Any], counts: Sequence[int], n_frames
                     stages[k].append(res.timings_ms[k])
                 found.append(len(res.faces))
         row = {"faces": n, "detect_every": every, "frames": n_frames, "mean_faces_found": float(np.mean(found)),
-               "clock": clock, "threads": threads}
+               "clock": clock, "threads": threads, "detector": pipe.detector.name, "detect_width": cfg.width}
         for k, v in stages.items():
             row[k] = {"median": pct(v, 50), "p95": pct(v, 95)}
         row["fps_median"] = 1000.0 / row["total"]["median"]
         row["classify_per_face_ms"] = row["classify"]["median"] / max(1e-9, np.mean(found))
         rows.append(row)
-        print("latency [{}]: {} faces (every {}): total median {:.1f} ms p95 {:.1f} ms, detect {:.1f}, classify {:.2f}, "
-              "render {:.2f}".format(clock, n, every, row["total"]["median"], row["total"]["p95"], row["detect"]["median"],
-                                     row["classify"]["median"], row["render"]["median"]), file=sys.stderr)
+        print("latency [{}, {} @{}]: {} faces (every {}): total median {:.1f} ms p95 {:.1f} ms, detect {:.1f}, "
+              "classify {:.2f}, render {:.2f}".format(clock, row["detector"], cfg.width, n, every,
+                                                      row["total"]["median"], row["total"]["p95"],
+                                                      row["detect"]["median"], row["classify"]["median"],
+                                                      row["render"]["median"]), file=sys.stderr)
     cv2.setNumThreads(cv2_threads)
     return rows
 
@@ -219,12 +240,115 @@ def bench_classifier(bundle: Any, threads: int, reps: int = 300) -> Dict[str, An
     return out
 
 
+# ---------------------------------------------------------------------- detectors side by side
+def bench_detectors(root: str, configs: Sequence[Tuple[str, Optional[int]]], n_frames: int, warmup: int = 5,
+                    seed: int = 21) -> List[Dict[str, Any]]:
+    """Each (detector, width) on the same composed frames: recall, false positives, detection time (wall, pinned)."""
+    faces = load_faces(root, "test", per_class=max(4, (4 * n_frames) // 7 + 1), seed=seed)
+    rng = np.random.RandomState(seed)
+    order = rng.permutation(len(faces))
+    scenes = []
+    for k in range(n_frames):
+        idx = [order[(4 * k + j) % len(order)] for j in range(4)]
+        scenes.append(compose_frame([faces[i][0] for i in idx], rng, side=(100, 150)))
+    empty = [compose_frame([], np.random.RandomState(500 + s))[0] for s in range(max(5, n_frames // 3))]
+    rows = []
+    for name, width in configs:
+        det = make_detector(DetectConfig(detector=name, detect_width=width))
+        for frame, _ in scenes[:warmup]:
+            det.faces(frame)
+        n_gt = n_hit = n_fp = 0
+        ts = []
+        ious = []  # type: List[float]
+        for frame, gt in scenes:
+            t0 = time.perf_counter()
+            found = det.detect(frame)
+            ts.append(1000.0 * (time.perf_counter() - t0))
+            used = set()
+            for g in gt:
+                best = max(range(len(found)), key=lambda j: iou(g, found[j]), default=None)
+                if best is not None and best not in used and iou(g, found[best]) >= 0.3:
+                    used.add(best)
+                    ious.append(iou(g, found[best]))
+            n_gt += len(gt)
+            n_hit += len(used)
+            n_fp += len(found) - len(used)
+        fp_empty = sum(len(det.detect(f)) for f in empty)
+        row = {"detector": det.name, "detect_width": det.cfg.width, "frames": len(scenes), "faces": n_gt,
+               "found": n_hit, "recall": n_hit / max(1, n_gt), "recall_ci": wilson(n_hit, n_gt),
+               "false_positives": n_fp, "empty_frames": len(empty), "fp_empty": fp_empty,
+               "median_iou": float(np.median(ious)) if ious else float("nan"),
+               "detect_ms": {"median": pct(ts, 50), "p95": pct(ts, 95)}}
+        rows.append(row)
+        print("detector {} @{}: recall {}/{} = {:.1%}, {} false positives (+{} on {} empty frames), {:.1f} / {:.1f} "
+              "ms".format(det.name, det.cfg.width, n_hit, n_gt, row["recall"], n_fp, fp_empty, len(empty),
+                          row["detect_ms"]["median"], row["detect_ms"]["p95"]), file=sys.stderr)
+    return rows
+
+
+# ---------------------------------------------------------------------- alignment
+def alignment(bundle: Any, root: str, per_class: int, threads: int, width: Optional[int] = None,
+              seed: int = 13) -> Dict[str, Any]:
+    """Accuracy with alignment off vs on, for faces pasted upright and rotated by +-15..30 degrees (YuNet)."""
+    faces = load_faces(root, "test", per_class=per_class, seed=4)
+    pipe = Pipeline.from_bundle(bundle, threads=threads, smooth=False)
+    det = make_detector(DetectConfig(detector="yunet", detect_width=width))
+    labels = np.array([f[1] for f in faces])
+    orig = np.concatenate([pipe.classify_crops([f[0] for f in faces[i:i + 256]]).argmax(1)
+                           for i in range(0, len(faces), 256)]) == labels
+    out = {"n_faces": len(faces), "detector": det.name, "detect_width": det.cfg.width, "conditions": []}
+    for cond in ("upright", "rotated"):
+        rng = np.random.RandomState(seed + (cond == "rotated"))
+        order = rng.permutation(len(faces))
+        matched = []  # (face index, detection, gray frame, angle)
+        n_gt = 0
+        for k in range(0, len(order) - 3, 4):
+            idx = order[k:k + 4]
+            angles = ([0.0] * 4 if cond == "upright" else
+                      [float(rng.uniform(15, 30) * rng.choice([-1, 1])) for _ in range(4)])
+            frame, gt = compose_frame([faces[i][0] for i in idx], rng, side=(100, 150), angles=angles)
+            gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+            found = det.faces(frame)
+            n_gt += len(gt)
+            used = set()
+            for gi, g in enumerate(gt):
+                best = max(range(len(found)), key=lambda j: iou(g, found[j].box), default=None)
+                if best is not None and best not in used and iou(g, found[best].box) > 0.3:
+                    used.add(best)
+                    matched.append((int(idx[gi]), found[best], gray, angles[gi]))
+        mi = np.array([m[0] for m in matched], int)
+        y = labels[mi]
+        res = {"condition": cond, "n_pasted": n_gt, "n_found": len(matched), "recall": len(matched) / max(1, n_gt),
+               "acc_original": float(orig[mi].mean()) if len(mi) else float("nan")}
+        for name, pol in (("off", CropPolicy()), ("on", CropPolicy(align=True))):
+            crops = [pol.crop(g, d.box, d.landmarks) for _, d, g, _ in matched]
+            pred = np.concatenate([pipe.classify_crops(crops[i:i + 256]).argmax(1) for i in range(0, len(crops), 256)]
+                                  ) if crops else np.zeros(0, int)
+            ok = pred == y
+            res["acc_" + name] = float(ok.mean()) if len(ok) else float("nan")
+            res["acc_{}_ci".format(name)] = wilson(int(ok.sum()), len(ok))
+            res["ok_" + name] = ok
+        res["delta"] = res["acc_on"] - res["acc_off"]
+        res["delta_ci"] = paired_ci(res.pop("ok_off"), res.pop("ok_on"))
+        if cond == "rotated" and matched:
+            est = np.array([eye_angle(d.landmarks) for _, d, _, _ in matched])
+            true = -np.array([a for _, _, _, a in matched])
+            res["eye_angle_error_deg"] = {"median_abs": float(np.median(np.abs(est - true))),
+                                          "median_fraction_corrected": float(np.median(est / true))}
+        out["conditions"].append(res)
+        print("alignment [{}]: YuNet found {}/{}; accuracy off {:.3f}, on {:.3f} (delta {:+.3f}, 95 % CI {:+.3f} .. "
+              "{:+.3f}); original crops {:.3f}".format(cond, len(matched), n_gt, res["acc_off"], res["acc_on"],
+                                                       res["delta"], res["delta_ci"][0], res["delta_ci"][1],
+                                                       res["acc_original"]), file=sys.stderr)
+    return out
+
+
 # ---------------------------------------------------------------------- crop policy
-def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropPolicy], threads: int
-                ) -> Dict[str, Any]:
+def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropPolicy], threads: int,
+                detector: str = "haar") -> Dict[str, Any]:
     faces = load_faces(root, "test", per_class=per_class, seed=3)
     pipe = Pipeline.from_bundle(bundle, threads=threads, smooth=False)
-    det = FaceDetector(DetectConfig())
+    det = make_detector(DetectConfig(detector=detector))
     rng = np.random.RandomState(11)
     order = rng.permutation(len(faces))
     labels = np.array([f[1] for f in faces])
@@ -247,7 +371,8 @@ def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropP
     mi = np.array([m[0] for m in matched])
     y = labels[mi]
     ref = orig_pred[mi] == y
-    res = {"n_faces": len(faces), "n_pasted": n_gt, "n_found": len(matched), "recall": len(matched) / max(1, n_gt),
+    res = {"detector": det.name, "n_faces": len(faces), "n_pasted": n_gt, "n_found": len(matched),
+           "recall": len(matched) / max(1, n_gt),
            "acc_original_all": float((orig_pred == labels).mean()),
            "acc_original_all_ci": wilson(int((orig_pred == labels).sum()), len(labels)),
            "acc_original_found": float(ref.mean()), "acc_original_found_ci": wilson(int(ref.sum()), len(ref)),
@@ -266,24 +391,31 @@ def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropP
 
 
 # ---------------------------------------------------------------------- report
-def _latency_section(r: Dict[str, Any]) -> List[str]:
-    L = []
-    L.append("# Robot runtime benchmark")
-    L.append("")
-    L.append("Generated by `benchmarks/bench_robot.py` on {} — rerun: `{}`.".format(r["date"], r["command"]))
-    L.append("")
+SECTIONS = ("latency", "detectors", "alignment", "crop-policy")
+
+
+def _header(r: Dict[str, Any]) -> List[str]:
     c = r["cpu"]
-    L.append("- CPU: {} ({} logical CPUs on the host; ISA: {}; no AVX-512 / VNNI unless listed)".format(
-        c["model"], c["logical_cpus"], ", ".join(c["isa"])))
-    L.append("- pinned to cores {} (os.sched_setaffinity), ONNX Runtime intra_op_num_threads={}, cv2 threads {}; "
-             "Python {}, onnxruntime {}, opencv {}, numpy {}".format(r["cores"], r["threads"], r["cv2_threads"],
-                                                                    r["python"], r["onnxruntime"], r["opencv"],
-                                                                    r["numpy"]))
-    L.append("- classifier: `{}`{}".format(r["model_name"], " — **TIMING-ONLY untrained CNN** (no release bundle "
-                                             "existed): latencies are representative, its labels are meaningless"
-                                             if r["timing_only"] else ""))
-    L.append("- load: {}".format(r["load_note"]))
-    L.append("")
+    return [
+        "# Robot runtime benchmark",
+        "",
+        "Generated by `benchmarks/bench_robot.py` on {} — rerun: `{}`.".format(r["date"], r["command"]),
+        "",
+        "- CPU: {} ({} logical CPUs on the host; ISA: {}; no AVX-512 / VNNI unless listed)".format(
+            c["model"], c["logical_cpus"], ", ".join(c["isa"])),
+        "- pinned to cores {} (os.sched_setaffinity), ONNX Runtime intra_op_num_threads={}, cv2 threads {}; "
+        "Python {}, onnxruntime {}, opencv {}, numpy {}".format(r["cores"], r["threads"], r["cv2_threads"],
+                                                               r["python"], r["onnxruntime"], r["opencv"], r["numpy"]),
+        "- classifier: `{}`{}".format(r["model_name"], " — **TIMING-ONLY untrained CNN** (no release bundle "
+                                      "existed): latencies are representative, its labels are meaningless"
+                                      if r["timing_only"] else ""),
+        "- load: {}".format(r["load_note"]),
+        "",
+    ]
+
+
+def _latency_section(r: Dict[str, Any]) -> List[str]:
+    L = _header(r)
     L.append("## Frame latency, 640×480, end to end (ms; median / p95 over {} frames after {} warm-up)".format(
         r["frames"], r["warmup"]))
     L.append("")
@@ -291,70 +423,159 @@ def _latency_section(r: Dict[str, Any]) -> List[str]:
              "above). `cpu`: CPU time of the frame with 1 ORT and 1 OpenCV thread (time.thread_time), which does not "
              "depend on other load: an upper bound for one idle core.")
     L.append("")
-    L.append("| clock | faces | detect every | detect | preprocess | classify | render | total | FPS (median) | "
-             "classify/face |")
-    L.append("|---|---|---|---|---|---|---|---|---|---|")
+    L.append("| clock | detector @ width | faces | detect every | detect | preprocess | classify | render | total | "
+             "FPS (median) | classify/face |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for row in r["latency"]:
         def mp(k: str) -> str:
             return "{:.2f} / {:.2f}".format(row[k]["median"], row[k]["p95"])
-        L.append("| {} | {} | {} | {} | {} | {} | {} | {} | {:.0f} | {:.3f} |".format(
-            row["clock"], row["faces"], row["detect_every"], mp("detect"), mp("preprocess"), mp("classify"), mp("render"),
-            mp("total"), row["fps_median"], row["classify_per_face_ms"]))
+        L.append("| {} | {} @ {} | {} | {} | {} | {} | {} | {} | {} | {:.0f} | {:.3f} |".format(
+            row["clock"], row.get("detector", "haar"), row.get("detect_width", 320), row["faces"], row["detect_every"],
+            mp("detect"), mp("preprocess"), mp("classify"), mp("render"), mp("total"), row["fps_median"],
+            row["classify_per_face_ms"]))
     L.append("")
+    budget = [row for row in r["latency"] if row["clock"] == "wall" and row["faces"] == 4 and row["detect_every"] == 1]
+    if budget:
+        L.append("### Frame budget: 4 faces, detecting on every frame, wall clock on 2 cores — target p95 ≤ {:.0f} ms "
+                 "(30 FPS)".format(BUDGET_MS))
+        L.append("")
+        L.append("| detector @ width | total median | total p95 | verdict |")
+        L.append("|---|---|---|---|")
+        for row in budget:
+            L.append("| {} @ {} | {:.1f} ms | {:.1f} ms | {} |".format(
+                row["detector"], row["detect_width"], row["total"]["median"], row["total"]["p95"],
+                "**pass**" if row["total"]["p95"] <= BUDGET_MS else "fail"))
+        L.append("")
     cb = r["classifier_only"]
     L.append("Classifier alone: batch 1 {:.3f} ms (p95 {:.3f}), batch 4 {:.3f} ms (p95 {:.3f}). Peak RSS of the "
              "benchmark process: **{:.0f} MB** (VmHWM; includes FER2013 faces held for composing).".format(
                  cb["batch1"]["median"], cb["batch1"]["p95"], cb["batch4"]["median"], cb["batch4"]["p95"],
                  r["peak_rss_mb"]))
     L.append("")
-    L.append("Targets (issue 6): ≥ 30 FPS with 4 faces, classifier ≤ 1 ms per face, RSS ≤ 150 MB.")
-    L.append("")
+    L.append("Targets (issues 6, 11): ≥ 30 FPS with 4 faces (p95 ≤ 33 ms detecting on every frame), classifier ≤ 1 ms "
+             "per face, RSS ≤ 150 MB.")
     return L
 
 
-def write_report(path: str, r: Dict[str, Any]) -> None:
-    L = _latency_section(r) if r.get("latency") else []
-    C = []  # the crop-policy section
+def _detectors_section(r: Dict[str, Any]) -> List[str]:
+    L = ["## Detectors side by side: Haar vs YuNet on the same composed frames", ""]
+    rows = r["detectors"]
+    L.append("Measured {} in one run; {} frames of 4 FER2013 test faces (100–150 px) on a textured 640×480 background, "
+             "a face counts as found at IoU ≥ 0.3 with its pasted box; false positives also on {} frames without "
+             "faces. Detection time: wall clock on the pinned cores.".format(r["date"], rows[0]["frames"],
+                                                                             rows[0]["empty_frames"]))
+    L.append("")
+    L.append("| detector @ width | recall (95 % CI) | false positives (4-face / empty frames) | median IoU | "
+             "detect ms median / p95 |")
+    L.append("|---|---|---|---|---|")
+    for d in rows:
+        L.append("| {} @ {} | {}/{} = {:.1%} ({:.1%}–{:.1%}) | {} / {} | {:.2f} | {:.2f} / {:.2f} |".format(
+            d["detector"], d["detect_width"], d["found"], d["faces"], d["recall"], d["recall_ci"][0],
+            d["recall_ci"][1], d["false_positives"], d["fp_empty"], d["median_iou"], d["detect_ms"]["median"],
+            d["detect_ms"]["p95"]))
+    return L
+
+
+def _alignment_section(r: Dict[str, Any]) -> List[str]:
+    runs = r["alignment"]
+    L = ["## Alignment from YuNet's eye landmarks: accuracy off vs on", ""]
+    L.append("Measured {} with `{}` — command: `{}`. {} FER2013 test faces pasted 4 per frame (100–150 px), upright "
+             "and rotated by a random ±15–30°; for the faces YuNet found, the same crops classified without and with "
+             "alignment (paired bootstrap 95 % CI of the difference).".format(
+                 r["date"], r["crop_model_name"], r["command"], runs[0]["n_faces"]))
+    L.append("")
+    L.append("| YuNet @ width | faces | found | original crops | align off (95 % CI) | align on (95 % CI) | "
+             "Δ on − off (paired 95 % CI) | tilt undone (median) |")
+    L.append("|---|---|---|---|---|---|---|---|")
+    for a in runs:
+        for c in a["conditions"]:
+            e = c.get("eye_angle_error_deg")
+            L.append("| {} | {} | {}/{} | {:.1%} | {:.1%} ({:.1%}–{:.1%}) | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} "
+                     "… {:+.1%}) | {} |".format(
+                         a["detect_width"], c["condition"], c["n_found"], c["n_pasted"], c["acc_original"],
+                         c["acc_off"], c["acc_off_ci"][0], c["acc_off_ci"][1], c["acc_on"], c["acc_on_ci"][0],
+                         c["acc_on_ci"][1], c["delta"], c["delta_ci"][0], c["delta_ci"][1],
+                         "{:.0%} (eye line off by {:.1f}°)".format(e["median_fraction_corrected"], e["median_abs"])
+                         if e else "—"))
+    L.append("")
+    for a in runs:
+        helps = all(c["delta_ci"][0] > 0 for c in a["conditions"] if c["condition"] == "rotated") and all(
+            c["delta_ci"][0] > -0.02 for c in a["conditions"] if c["condition"] == "upright")
+        L.append("- YuNet @ {}: decision rule (on by default only if it helps on rotated faces, CI above 0, without "
+                 "costing more than 2 points on upright ones) — {}.".format(
+                     a["detect_width"], "**met: turn it on** (`CropPolicy.align` default)" if helps else
+                     "not met: it stays off (`--align` / `_align:=true` to use it)"))
+    return L
+
+
+def _crop_section(r: Dict[str, Any]) -> List[str]:
+    C = []
     cp = r.get("crop_policy")
-    C.append("## Crop policy: accuracy on Haar-found faces vs the original crops")
+    det = cp.get("detector", "haar") if cp else "haar"
+    C.append("## Crop policy: accuracy on {}-found faces vs the original crops".format(det.capitalize()
+                                                                                   if det == "haar" else "YuNet"))
     C.append("")
-    if not cp:
-        C.append("Not run: {}.".format(r.get("crop_policy_note", "pass --crop-policy with a trained --model")))
-    else:
-        C.append("Measured {} with `{}` ({}) — command: `{}`.".format(r["date"], r["crop_model_name"],
-                                                                     r["crop_model_note"], r["command"]))
-        C.append("")
-        lo, hi = cp["acc_original_found_ci"]
-        C.append("{} FER2013 test faces pasted 4 per frame (100–150 px) into 640×480 frames; Haar found {} of {} "
-                 "(recall {:.1%}). Accuracy on the original 48×48 crops: all faces {:.1%}, the faces Haar found "
-                 "**{:.1%}** (95 % CI {:.1%}–{:.1%}, n={}). The same found faces, cropped from the Haar box:".format(
-                     cp["n_faces"], cp["n_found"], cp["n_pasted"], cp["recall"], cp["acc_original_all"],
-                     cp["acc_original_found"], lo, hi, cp["n_found"]))
-        C.append("")
-        C.append("| margin per side | shift down | accuracy (95 % CI) | Δ vs original crops (paired 95 % CI) |")
-        C.append("|---|---|---|---|")
-        for p in cp["policies"]:
-            C.append("| {:+.2f} | {:+.2f} | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} … {:+.1%}) |".format(
-                p["margin"], p["shift_y"], p["acc"], p["acc_ci"][0], p["acc_ci"][1], p["delta_vs_original"],
-                p["delta_ci"][0], p["delta_ci"][1]))
-        best = max(cp["policies"], key=lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"])))
-        C.append("")
-        C.append("Best (ties go to the smaller change): margin {:+.2f}, shift {:+.2f} ({:.1%} vs {:.1%} on the "
-                 "original crops).".format(
-            best["margin"], best["shift_y"], best["acc"], cp["acc_original_found"]))
+    C.append("Measured {} with `{}` ({}) — command: `{}`.".format(r["date"], r["crop_model_name"],
+                                                                 r["crop_model_note"], r["command"]))
     C.append("")
-    latency, crop = "\n".join(L), "\n".join(C)
-    old = open(path).read() if os.path.isfile(path) else ""
-    if "<!-- crop-policy -->" in old:
-        old_latency, old_crop = old.split("<!-- crop-policy -->", 1)
-        if not r.get("latency"):
-            latency = old_latency.rstrip("\n")
-        if not cp:
-            crop = old_crop.strip("\n")
-    os.makedirs(os.path.dirname(path), exist_ok=True)
+    lo, hi = cp["acc_original_found_ci"]
+    C.append("{} FER2013 test faces pasted 4 per frame (100–150 px) into 640×480 frames; {} found {} of {} "
+             "(recall {:.1%}). Accuracy on the original 48×48 crops: all faces {:.1%}, the faces found "
+             "**{:.1%}** (95 % CI {:.1%}–{:.1%}, n={}). The same found faces, cropped from the detector's box:".format(
+                 cp["n_faces"], det, cp["n_found"], cp["n_pasted"], cp["recall"], cp["acc_original_all"],
+                 cp["acc_original_found"], lo, hi, cp["n_found"]))
+    C.append("")
+    C.append("| margin per side | shift down | accuracy (95 % CI) | Δ vs original crops (paired 95 % CI) |")
+    C.append("|---|---|---|---|")
+    for p in cp["policies"]:
+        C.append("| {:+.2f} | {:+.2f} | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} … {:+.1%}) |".format(
+            p["margin"], p["shift_y"], p["acc"], p["acc_ci"][0], p["acc_ci"][1], p["delta_vs_original"],
+            p["delta_ci"][0], p["delta_ci"][1]))
+    best = max(cp["policies"], key=lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"])))
+    C.append("")
+    C.append("Best (ties go to the smaller change): margin {:+.2f}, shift {:+.2f} ({:.1%} vs {:.1%} on the original "
+             "crops).".format(best["margin"], best["shift_y"], best["acc"], cp["acc_original_found"]))
+    return C
+
+
+def _read_sections(text: str) -> Dict[str, str]:
+    """The sections of an existing report (``<!-- section:NAME -->`` markers; the older single
+    ``<!-- crop-policy -->`` marker splits latency / crop policy)."""
+    out = {}  # type: Dict[str, str]
+    if "<!-- section:" in text:
+        for part in text.split("<!-- section:")[1:]:
+            name, _, body = part.partition(" -->")
+            out[name.strip()] = body.strip("\n")
+    elif "<!-- crop-policy -->" in text:
+        lat, crop = text.split("<!-- crop-policy -->", 1)
+        out["latency"], out["crop-policy"] = lat.strip("\n"), crop.strip("\n")
+    return out
+
+
+def write_report(path: str, r: Dict[str, Any]) -> None:
+    """Write the sections measured in this run; keep the others from the existing report."""
+    old = _read_sections(open(path).read()) if os.path.isfile(path) else {}
+    new = {}
+    if r.get("latency"):
+        new["latency"] = "\n".join(_latency_section(r))
+    if r.get("detectors"):
+        new["detectors"] = "\n".join(_detectors_section(r))
+    if r.get("alignment"):
+        new["alignment"] = "\n".join(_alignment_section(r))
+    if r.get("crop_policy"):
+        new["crop-policy"] = "\n".join(_crop_section(r))
+    merged = dict(old)
+    merged.update(new)
+    if "latency" not in merged:
+        merged["latency"] = "\n".join(_header(r) + ["Latency: not measured in this run."])
+    parts = []
+    for name in SECTIONS:
+        if name in merged:
+            parts.append("<!-- section:{} -->\n{}\n".format(name, merged[name]))
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".partial"
     with open(tmp, "w") as f:
-        f.write(latency + "\n\n<!-- crop-policy -->\n" + crop + "\n")
+        f.write("\n".join(parts))
     os.replace(tmp, path)
 
 
@@ -363,6 +584,7 @@ def screenshot(bundle: Any, faces: List[Any], path: str, threads: int) -> None:
 
     frame = frames_with(faces, 3, 1, seed=5)[0]
     pipe = Pipeline.from_bundle(bundle, threads=threads, smooth=False)
+    pipe.warmup(frame.shape)
     write_image(path, pipe.process(frame).annotated)
     print("wrote {}".format(path), file=sys.stderr)
 
@@ -378,10 +600,20 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--every", type=int, nargs="+", default=[1, 2], help="detect every k frames (rows per k)")
     p.add_argument("--clock", nargs="+", default=["wall", "cpu"], choices=["wall", "cpu"],
                    help="wall-clock on the pinned cores and/or single-thread CPU time")
+    p.add_argument("--detectors", nargs="+", default=["yunet", "haar"], choices=["yunet", "haar"],
+                   help="detectors for the latency rows and --detection")
+    p.add_argument("--detect-widths", type=int, nargs="+", default=[320, 640],
+                   help="YuNet detection widths to measure (Haar always at its default 320)")
+    p.add_argument("--detection", action="store_true", help="Haar vs YuNet recall / false positives / time")
+    p.add_argument("--detection-frames", type=int, default=60, help="composed 4-face frames for --detection")
     p.add_argument("--crop-policy", action="store_true", help="run the crop-policy accuracy comparison")
-    p.add_argument("--crop-model", help="trained bundle for --crop-policy and --screenshot (default: --model)")
+    p.add_argument("--crop-detector", default="haar", choices=["yunet", "haar"], help="detector for --crop-policy")
+    p.add_argument("--alignment", action="store_true", help="alignment off vs on, upright and rotated faces")
+    p.add_argument("--crop-model", help="trained bundle for --crop-policy, --alignment and --screenshot (default: "
+                   "--model)")
     p.add_argument("--skip-latency", action="store_true", help="keep the latency section of an existing report")
-    p.add_argument("--per-class", type=int, default=150, help="FER2013 test faces per class for --crop-policy")
+    p.add_argument("--per-class", type=int, default=150, help="FER2013 test faces per class for --crop-policy and "
+                   "--alignment")
     p.add_argument("--margins", type=float, nargs="+", default=[-0.1, -0.05, 0.0, 0.05, 0.1, 0.2])
     p.add_argument("--shifts", type=float, nargs="+", default=[0.0, 0.05])
     p.add_argument("--screenshot", metavar="PNG", help="also render an overlay of a composed frame to PNG")
@@ -410,25 +642,34 @@ def main(argv: Optional[List[str]] = None) -> int:
               "frames": args.frames, "warmup": args.warmup,
               "load_note": args.load_note or "os.getloadavg() at start {}".format(
                   ", ".join("{:.2f}".format(v) for v in os.getloadavg()))}
+    configs = []  # type: List[Tuple[str, Optional[int]]]
+    for d in args.detectors:
+        configs += [(d, w) for w in args.detect_widths] if d == "yunet" else [(d, None)]
     report["latency"] = []
     for clock in ([] if args.skip_latency else args.clock):
-        for every in args.every:
-            report["latency"] += bench_latency(bundle, pool, args.faces, args.frames, args.warmup, args.threads,
-                                               every, clock)
+        for name, width in configs:
+            for every in args.every:
+                report["latency"] += bench_latency(bundle, pool, args.faces, args.frames, args.warmup, args.threads,
+                                                   every, clock, name, width)
     if not args.skip_latency:
         report["classifier_only"] = bench_classifier(bundle, args.threads)
+    if args.detection:
+        report["detectors"] = bench_detectors(root, configs, args.detection_frames)
     crop_bundle, crop_timing_only = (load_bundle(args.crop_model), False) if args.crop_model else (bundle,
                                                                                                    timing_only)
     report["crop_model_name"] = crop_bundle.name
     report["crop_model_note"] = json.dumps(crop_bundle.manifest.get("metrics", {}))[:200]
-    if args.crop_policy:
-        if crop_timing_only:
-            report["crop_policy_note"] = "the timing-only model is untrained; pass --crop-model with a trained bundle"
-        else:
-            pols = [CropPolicy(margin=m, shift_y=s) for s in args.shifts for m in args.margins]
-            report["crop_policy"] = crop_policy(crop_bundle, root, args.per_class, pols, args.threads)
-    else:
-        report["crop_policy_note"] = "this run did not pass --crop-policy"
+    for flag, key in ((args.crop_policy, "crop_policy"), (args.alignment, "alignment")):
+        if flag and crop_timing_only:
+            report[key + "_note"] = "the timing-only model is untrained; pass --crop-model with a trained bundle"
+            print("{}: skipped — {}".format(key, report[key + "_note"]), file=sys.stderr)
+    if args.crop_policy and not crop_timing_only:
+        pols = [CropPolicy(margin=m, shift_y=s) for s in args.shifts for m in args.margins]
+        report["crop_policy"] = crop_policy(crop_bundle, root, args.per_class, pols, args.threads,
+                                            args.crop_detector)
+    if args.alignment and not crop_timing_only:  # YuNet's landmarks are finer at a larger detection width
+        report["alignment"] = [alignment(crop_bundle, root, args.per_class, args.threads, w)
+                               for w in args.detect_widths]
     if args.screenshot:
         screenshot(crop_bundle, pool, args.screenshot, args.threads)
     report["peak_rss_mb"] = peak_rss_mb()

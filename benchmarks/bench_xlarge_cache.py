@@ -21,7 +21,7 @@ from models import checkpoint, registry
 from models.artifact import Artifact
 from optimize import augment
 from optimize.distill import LogitCache
-from optimize.teacher import hardware
+from ferry.hostinfo import hardware
 
 
 def peak_rss_mb() -> float:

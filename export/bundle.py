@@ -1,12 +1,15 @@
-"""Write a release bundle: a folder with ``model.onnx`` and ``manifest.json`` ("ferry.release/1").
+"""Write a release bundle: a folder with ``model.onnx``, the face detector and ``manifest.json`` ("ferry.release/1").
 
-``write_bundle(art, measured, report, out_dir)`` copies the artifact's ONNX bytes unchanged (so the manifest's
-sha256 is the artifact's) and writes a manifest that describes the model completely: the input contract
-(``x = (pixel * scale - mean[c]) / std[c]`` after resizing the grayscale face crop to ``size`` with
+``write_bundle(art, measured, report, out_dir, tta="none")`` copies the artifact's ONNX bytes unchanged (so the
+manifest's sha256 is the artifact's) and the YuNet face detector vendored in ``ferry_robot/models/`` (checked
+against its pinned sha256) with its licence, and writes a manifest that describes the model completely: the input
+contract (``x = (pixel * scale - mean[c]) / std[c]`` after resizing the grayscale face crop to ``size`` with
 ``interpolation``; NCHW float32), the output (name, logits or probabilities, labels in output-index order, argmax),
-the profile's figures with n and CIs, the profile and its verdict, and the lineage with sha256. The folder is built
-beside ``out_dir`` and renamed into place, so a killed write never leaves a half bundle that looks complete; the
-result is read back with :func:`ferry_robot.bundle.load_bundle` before it is kept.
+the test-time augmentation the robot applies (``tta``: mode and merge rule), the detector (file, sha256, input
+width, score and NMS thresholds), the profile's figures with n and CIs, the profile and its verdict, and the lineage
+with sha256. Every file is named by a bare file name. The folder is built beside ``out_dir`` and renamed into place,
+so a killed write never leaves a half bundle that looks complete; the result is read back with
+:func:`ferry_robot.bundle.load_bundle` before it is kept.
 """
 
 from __future__ import annotations
@@ -19,11 +22,14 @@ from pathlib import Path
 from typing import Any
 
 from ferry.io import sha256_file
+from ferry_robot import tta as tta_mod
 from ferry_robot.bundle import FORMAT, MANIFEST, BundleError, load_bundle, validate_manifest
+from ferry_robot.detect import MODELS_DIR, YUNET_FILE, YUNET_SHA256, DetectConfig
 from ferry_robot.preprocess import Preprocess
 from models.artifact import Artifact
 
 MODEL_FILE = "model.onnx"
+DETECTOR_LICENSE = YUNET_FILE.rsplit(".", 1)[0] + ".LICENSE"
 _CV2_NAMES = {"area": "INTER_AREA", "linear": "INTER_LINEAR", "cubic": "INTER_CUBIC", "nearest": "INTER_NEAREST"}
 _ACC_KEYS = ("n", "correct", "accuracy", "ci95_low", "ci95_high", "ci98_low", "ci98_high", "normal_ci95_low",
              "normal_ci95_high", "normal_ci98_low", "normal_ci98_high", "macro_f1")
@@ -57,9 +63,25 @@ def _metrics(m: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def detector_block(detector_path: Path, cfg: DetectConfig = DetectConfig()) -> dict[str, Any]:
+    """The manifest's ``detector`` block for the YuNet file at ``detector_path`` with ``cfg``'s settings."""
+    return {"name": "yunet", "file": detector_path.name, "sha256": sha256_file(detector_path),
+            "size_bytes": detector_path.stat().st_size, "license_file": DETECTOR_LICENSE,
+            "input_width": cfg.width, "score_threshold": cfg.score_threshold, "nms_threshold": cfg.nms_threshold,
+            "top_k": cfg.top_k, "min_size": cfg.min_size,
+            "source": "OpenCV Zoo models/face_detection_yunet/face_detection_yunet_2023mar.onnx (zoo tag 4.10.0), "
+                      "run with cv2.FaceDetectorYN (OpenCV >= 4.8)",
+            "license": "MIT per the OpenCV Zoo model card; the zoo repository is Apache-2.0 (text in license_file)"}
+
+
 def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any], model_path: Path,
-                 name: str | None = None) -> dict[str, Any]:
-    """The manifest dict for ``art`` (already measured and gated in ``report``); validated before it is returned."""
+                 name: str | None = None, tta: str = "none", detector: dict[str, Any] | None = None
+                 ) -> dict[str, Any]:
+    """The manifest dict for ``art`` (already measured and gated in ``report``); validated before it is returned.
+
+    ``tta``: the test-time augmentation the robot applies (``ferry_robot.tta.MODES``); ``detector``: the
+    :func:`detector_block` of the bundle's detector file (None: no detector block)."""
+    tta_mod.check_mode(tta)
     pre = Preprocess.from_dict(art.preprocessing)
     io = measured["io"]
     inp = pre.to_manifest(io["input"])
@@ -80,6 +102,7 @@ def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
         "input": inp,
         "output": {"name": io["output"], "kind": io["output_kind"], "shape": [-1, len(measured["labels"])]},
         "labels": list(measured["labels"]),
+        "tta": {"mode": tta, "merge": tta_mod.MERGE},
         "metrics": _metrics(measured),
         "profile": {"name": prof["name"], "file": prof.get("file"), "sha256": prof.get("sha256"),
                     "verdict": verdict["verdict"], "checks": verdict["checks"], "warnings": verdict["warnings"],
@@ -88,13 +111,44 @@ def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
         "source_artifact": {"name": art.name, "stage": art.stage, "sha256": art.sha256,
                             "versions": art.versions},
     }
+    if detector is not None:
+        m["detector"] = detector
     validate_manifest(m, "manifest for " + art.name)
     return m
 
 
+def check_loadable(bundle_dir: str) -> None:
+    """Load ``bundle_dir`` as the robot does: the reader (files, sha256), the classifier checked against the
+    manifest with a test call, and the detector the manifest names. Raises BundleError listing what fails."""
+    from ferry_robot.classifier import Classifier, ClassifierError
+    from ferry_robot.detect import DetectorError, YuNetDetector, yunet_support
+    from ferry_robot.pipeline import detect_config
+
+    b = load_bundle(bundle_dir)
+    problems = []
+    try:
+        Classifier.from_bundle(b, threads=1)
+    except ClassifierError as e:
+        problems.append(str(e))
+    if b.detector is not None and yunet_support() is None:
+        try:
+            YuNetDetector(detect_config(b))
+        except DetectorError as e:
+            problems.append(str(e))
+    if problems:
+        raise BundleError(f"{bundle_dir}: the robot could not load this bundle: {'; '.join(problems)}")
+
+
 def write_bundle(art: Artifact, measured: dict[str, Any], report: dict[str, Any], out_dir: str | Path,
-                 name: str | None = None) -> Path:
-    """Write ``out_dir/model.onnx`` + ``out_dir/manifest.json`` atomically; returns ``out_dir``."""
+                 name: str | None = None, tta: str = "none", detector: DetectConfig | None = DetectConfig()
+                 ) -> Path:
+    """Write ``out_dir/{model.onnx, <detector>.onnx, <detector>.LICENSE, manifest.json}`` atomically; returns
+    ``out_dir``. ``tta``: the robot's test-time augmentation; ``detector``: the YuNet settings the manifest records
+    (None: no detector in the bundle — the robot then uses its vendored copy with default settings)."""
+    try:
+        tta_mod.check_mode(tta)
+    except tta_mod.TTAError as e:
+        raise BundleError(f"{art.path}: {e}") from e
     out_dir = Path(out_dir).resolve()
     if art.path.suffix != ".onnx":
         raise BundleError(f"{art.path}: only ONNX artifacts can be released (stage {art.stage!r}); export it first")
@@ -110,12 +164,25 @@ def write_bundle(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
         shutil.copyfile(art.path, tmp / MODEL_FILE)
         if sha256_file(tmp / MODEL_FILE) != art.sha256:
             raise BundleError(f"{art.path}: copy does not match the artifact's sha256 (file changing underneath?)")
-        manifest = manifest_for(art, measured, report, tmp / MODEL_FILE, name)
+        files = [MODEL_FILE, MANIFEST]
+        block = None
+        if detector is not None:
+            src = Path(MODELS_DIR) / YUNET_FILE
+            if not src.is_file() or sha256_file(src) != YUNET_SHA256:
+                raise BundleError(f"{src}: the vendored YuNet detector is missing or changed (expected sha256 "
+                                  f"{YUNET_SHA256}); restore it from ../shared/models/yunet/ (PROVENANCE.md)")
+            shutil.copyfile(src, tmp / YUNET_FILE)
+            shutil.copyfile(Path(MODELS_DIR) / "LICENSE", tmp / DETECTOR_LICENSE)
+            block = detector_block(tmp / YUNET_FILE, detector)
+            if block["sha256"] != YUNET_SHA256:
+                raise BundleError(f"{src}: copy does not match its sha256 (file changing underneath?)")
+            files += [YUNET_FILE, DETECTOR_LICENSE]
+        manifest = manifest_for(art, measured, report, tmp / MODEL_FILE, name, tta=tta, detector=block)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-        for f in (MODEL_FILE, MANIFEST):
+        for f in files:
             with open(tmp / f, "rb") as fh:
                 os.fsync(fh.fileno())
-        load_bundle(str(tmp))  # the reader the robot uses must accept it
+        check_loadable(str(tmp))  # the robot's own reader, classifier and detector must accept it
         os.chmod(tmp, 0o755)
         old = None
         if out_dir.exists():

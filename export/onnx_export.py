@@ -14,7 +14,6 @@ Metadata props: ``labels`` (JSON list), ``preprocessing`` (the contract, JSON), 
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -30,11 +29,14 @@ import onnx
 import torch
 from torch import nn
 
+from ferry import config as cfgio
 from ferry.data import SPLITS, load, resolve_data_dir
+from ferry.hostinfo import hardware
 from ferry.io import sha256_file
+from ferry.ort import session
 from ferry_robot import LABELS
 from ferry_robot.preprocess import Preprocess
-from models import registry
+from models import checkpoint, registry
 from models.artifact import Artifact
 
 log = logging.getLogger(__name__)
@@ -104,20 +106,6 @@ def real_faces(source: str, split: str, n: int, seed: int = 0, exclude: np.ndarr
     if exclude is not None:
         idx = idx[~np.isin(idx, exclude)]
     return data.images[np.sort(idx[:n])]
-
-
-def session(path: str | Path, threads: int = 2, optimize: bool = True) -> Any:
-    """An ONNX Runtime CPU session pinned to ``threads`` intra-op threads (sequential execution)."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimize
-                                   else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
-    so.log_severity_level = 3
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
 def run_onnx(sess: Any, x: np.ndarray, batch_size: int = 256) -> np.ndarray:
@@ -249,11 +237,8 @@ def export(src: Artifact, cfg: ExportConfig, out_dir: str | Path, *, faces: np.n
     """Export ``src`` to ONNX fp32 in ``out_dir``, checked (checker + parity on real faces); returns its Artifact.
 
     ``faces``: uint8 crops (N, h, w) for the parity check; default: ``parity_n`` FER2013 faces."""
-    from optimize.prune import load_pruned
-    from optimize.teacher import hardware
-
     out_dir = Path(out_dir)
-    model, card = load_pruned(src.path)
+    model, card = checkpoint.load_model(src.path)
     pre = Preprocess.from_dict(card["preprocessing"])
     labels = list(card.get("labels", LABELS))
     if faces is None:
@@ -292,20 +277,14 @@ def export(src: Artifact, cfg: ExportConfig, out_dir: str | Path, *, faces: np.n
 
 # ------------------------------------------------------------------------------------------------ CLI
 def main(argv: list[str] | None = None) -> int:
-    from optimize.teacher import config_from_args, setup_logging
-
-    ap = argparse.ArgumentParser(prog="ferry-export", description="Export a ferry checkpoint to ONNX (checked).")
-    ap.add_argument("--src", required=True, help="checkpoint (or its .artifact.json) to export")
-    ap.add_argument("--config", help="TOML with ExportConfig keys")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, e.g. opset=18")
-    ap.add_argument("--out", default="artifacts/onnx", help="output folder")
-    args = ap.parse_args(argv)
-    setup_logging()
-    cfg = config_from_args(ExportConfig, args.config, args.set)
-    art = export(Artifact.load(args.src), cfg, Path(args.out))
-    print(json.dumps({"artifact": str(art.record_path), "total_bytes": art.metrics["total_bytes"],
-                      "parity": art.metrics["parity"]}))
-    return 0
+    return cfgio.stage_main(
+        ExportConfig, export, argv, prog="ferry-export", description="Export a ferry checkpoint to ONNX (checked).",
+        out="artifacts/onnx", load=Artifact.load,
+        inputs=[cfgio.Input("--src", "checkpoint (or its .artifact.json) to export")],
+        config_help="TOML with ExportConfig keys", set_example="opset=18",
+        errors=(ParityError, FaceError, checkpoint.CheckpointError),
+        summary=lambda art: {"artifact": str(art.record_path), "total_bytes": art.metrics["total_bytes"],
+                             "parity": art.metrics["parity"]})
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ recorded, never hidden. Agreement below ``min_agreement`` is a :class:`Quantizat
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -31,10 +30,13 @@ import numpy as np
 import onnx
 from onnxruntime.quantization import CalibrationDataReader
 
+from export.onnx_export import (INPUT_NAME, OUTPUT_NAME, FaceError, read_metadata, real_faces, run_onnx, save_onnx,
+                                set_metadata, tensor_bytes)
+from ferry import config as cfgio
+from ferry import hostinfo
+from ferry.ort import session
 from ferry_robot.preprocess import Preprocess
 from models.artifact import Artifact
-from export.onnx_export import (INPUT_NAME, OUTPUT_NAME, read_metadata, real_faces, run_onnx, save_onnx, session,
-                                set_metadata, tensor_bytes)
 
 log = logging.getLogger(__name__)
 
@@ -98,9 +100,7 @@ class QuantizeConfig:
 
 # ------------------------------------------------------------------------------------------------ helpers
 def host_isa() -> list[str]:
-    from optimize.teacher import hardware
-
-    return hardware()["isa"]
+    return hostinfo.isa()
 
 
 def resolve_target(target: str) -> tuple[str, str, bool]:
@@ -228,8 +228,6 @@ def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_f
     ``calib_faces`` / ``eval_faces``: uint8 crops (N, h, w); default: disjoint draws of FER2013 Training faces."""
     from onnxruntime.quantization import quant_pre_process
 
-    from optimize.teacher import hardware
-
     if src.stage != "onnx":
         raise QuantizationError(f"{src.path}: quantize needs an 'onnx' artifact (from export.onnx_export), "
                                 f"got stage {src.stage!r}")
@@ -300,7 +298,7 @@ def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_f
         log.warning("quantize: int8 is SLOWER than its fp32 on this machine (%.3f ms vs %.3f ms median, batch 1, "
                     "%d threads, ISA %s) — recorded as int8_faster_than_fp32=false", lat_int8["median_ms"],
                     lat_fp32["median_ms"], cfg.bench_threads, host_isa())
-    hw = hardware()
+    hw = hostinfo.hardware()
     metrics = {
         **save_info, "params": src.metrics.get("params"), "macs": src.metrics.get("macs"),
         "fp32_total_bytes": src.metrics.get("total_bytes"), "initializer_bytes": tensor_bytes(m),
@@ -324,23 +322,20 @@ def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_f
 
 # ------------------------------------------------------------------------------------------------ CLI
 def main(argv: list[str] | None = None) -> int:
-    from optimize.teacher import config_from_args, setup_logging
+    return cfgio.stage_main(
+        QuantizeConfig, quantize, argv, prog="ferry-quantize",
+        description="Quantize an ONNX artifact to int8 (ORT static).", out="artifacts/int8", load=Artifact.load,
+        inputs=[cfgio.Input("--src", "ONNX fp32 artifact (or its .artifact.json)")],
+        config_help="TOML with QuantizeConfig keys", set_example='calibration="entropy" or fallback_k=2',
+        errors=(QuantizationError, FaceError),
+        summary=_summary)
 
-    ap = argparse.ArgumentParser(prog="ferry-quantize", description="Quantize an ONNX artifact to int8 (ORT static).")
-    ap.add_argument("--src", required=True, help="ONNX fp32 artifact (or its .artifact.json)")
-    ap.add_argument("--config", help="TOML with QuantizeConfig keys")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help='override, e.g. calibration="entropy" or fallback_k=2')
-    ap.add_argument("--out", default="artifacts/int8", help="output folder")
-    args = ap.parse_args(argv)
-    setup_logging()
-    cfg = config_from_args(QuantizeConfig, args.config, args.set)
-    art = quantize(Artifact.load(args.src), cfg, Path(args.out))
+
+def _summary(art: Artifact) -> dict[str, Any]:
     m = art.metrics
-    print(json.dumps({"artifact": str(art.record_path), "total_bytes": m["total_bytes"],
-                      "agreement_with_parent": m["agreement_with_parent"], "speedup_vs_fp32": m["speedup_vs_fp32"],
-                      "int8_faster_than_fp32": m["int8_faster_than_fp32"]}))
-    return 0
+    return {"artifact": str(art.record_path), "total_bytes": m["total_bytes"],
+            "agreement_with_parent": m["agreement_with_parent"], "speedup_vs_fp32": m["speedup_vs_fp32"],
+            "int8_faster_than_fp32": m["int8_faster_than_fp32"]}
 
 
 if __name__ == "__main__":

@@ -13,10 +13,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 from pathlib import Path
 from typing import Any
 
+from ferry.config import setup_logging
 from ferry_robot.bundle import BundleError
 from models.artifact import Artifact, ArtifactError
 from profiles.gate import best
@@ -54,7 +54,7 @@ def release(report_path: Path, out_dir: Path, name: str | None = None, which: st
     report = json.loads(report_path.read_text())
     chosen = choose(report, which)
     art = Artifact.load(chosen["path"])  # verifies the file still has the measured sha256
-    out = write_bundle(art, chosen, report, out_dir, name)
+    out = write_bundle(art, chosen, report, out_dir, name, tta=chosen.get("tta", "none"))
     a = chosen["accuracy"]
     log.info("release: %s (%s, %s) -> %s: accuracy %.4f [98%% CI %.4f, %.4f] n=%d, %.3f MB, face p95 %.2f ms",
              chosen["name"], chosen["stage"], chosen["sha256"][:12], out, a["accuracy"], a["ci98_low"], a["ci98_high"],
@@ -69,8 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", help="bundle name (default: the artifact's name)")
     ap.add_argument("--artifact", help="release this passing artifact (name or sha256 prefix) instead of the best")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-                        datefmt="%H:%M:%S", stream=sys.stderr)
+    setup_logging()
     report = Path(args.report)
     if not report.exists():
         log.error("release: %s does not exist; run `nox -s profile` first", report)

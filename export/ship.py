@@ -1,22 +1,30 @@
 """``nox -s ship -- --to DEST``: install a release bundle on a robot, atomically, keeping earlier releases.
 
-``python -m export.ship --to DEST [--bundle models/release/fer2013] [--rollback] [--status]
-[--ssh-config FILE] [--bwlimit KBITS]``
+``python -m export.ship --to DEST [--bundle models/release/fer2013] [--create] [--rollback] [--status]
+[--ssh-config FILE] [--bwlimit KBITS] [--remote-python CMD]``
 
 DEST is a local folder or ``[user@]host:path`` (OpenSSH's ``ssh``/``scp``; host keys are checked as your ssh
-config says — this tool never turns that off; it adds ``BatchMode=yes`` so it never prompts). Layout at DEST::
+config says — this tool never turns that off; it adds ``BatchMode=yes`` so it never prompts). A DEST that does not
+exist yet is created only with ``--create`` (a mistyped path is an error, not a new folder). Layout at DEST::
 
-    releases/<name>-<model sha256[:12]>-<manifest sha256[:8]>/{model.onnx, manifest.json, SHA256SUMS}
+    releases/<name>-<model sha256[:12]>-<manifest sha256[:8]>/{model.onnx, [detector,] manifest.json, SHA256SUMS}
     current  -> releases/<id>     (what the robot loads)
     previous -> releases/<id>     (what --rollback returns to)
     .staging/<id>.<token>/        (uploads in progress)
 
-A ship: (1) verify the bundle here (``ferry_robot.bundle.load_bundle``); (2) upload to a fresh staging folder;
-(3) on the receiving side, ``sha256sum -c`` the staged files against the sums computed here; (4) rename the staging
+A ship: (1) verify the bundle here (``ferry_robot.bundle.load_bundle``); (2) upload every file it names
+(``Bundle.files``) to a fresh staging folder; (3) on the receiving side, ``sha256sum -c`` the staged files against
+the sums computed here, then load them with the robot's own reader (``ferry_robot.bundle.load_bundle``, run by the
+robot's Python: ``--remote-python``, default ``python3``; this Python for a local DEST); (4) rename the staging
 folder into ``releases/``; (5) point ``previous`` at the old release and flip ``current`` with ``rename(2)`` of a
 new symlink over it. Until step 5 the robot's ``current`` is untouched, so a ship killed or failing anywhere leaves
-the robot on its previous release; stale staging folders are removed by the next ship. ``--rollback`` swaps
-``current`` and ``previous``. Both sides run the same POSIX sh script (GNU coreutils: ``sha256sum``, ``mv -T``).
+the robot on its previous release; a failed upload removes its staging folder, and a killed one's is removed by the
+next ship. ``--rollback`` makes ``previous`` current again only after the same two checks on it (its checksums
+and the robot's reader), so a corrupted previous release is refused and ``current`` stays as it is. Both sides run
+the same POSIX sh script (GNU coreutils: ``sha256sum``, ``mv -T``).
+
+Exit status: 0 done (the new state is printed as JSON), 1 the ship or rollback failed and ``current`` is unchanged,
+2 bad input (the bundle, DEST or an option; nothing was touched).
 """
 
 from __future__ import annotations
@@ -31,10 +39,13 @@ import shlex
 import shutil
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import ferry_robot
+from ferry.config import setup_logging
 from ferry.io import sha256_file
 from ferry_robot.bundle import MANIFEST, BundleError, load_bundle
 
@@ -43,10 +54,35 @@ SUMS = "SHA256SUMS"
 DEFAULT_BUNDLE = "models/release/fer2013"
 
 # One script for both sides: ``sh -c SCRIPT ferry-ship CMD ROOT ...`` here, ``ssh HOST sh -s -- CMD ROOT ...`` there.
+# ``commit`` and ``rollback`` end with the robot's Python command (its words as separate arguments), which runs the
+# runtime's own bundle reader on the release before ``current`` may point at it.
 REMOTE_SH = r"""
 set -eu
 cmd=$1; root=$2
 die() { echo "ferry-ship: $*" >&2; exit 3; }
+bad() { echo "ferry-ship: $*" >&2; exit 4; }  # bad input: nothing was touched
+READER='
+import sys
+try:
+    from ferry_robot.bundle import BundleError, load_bundle
+except ImportError as e:
+    sys.exit("ferry_robot is not importable by this Python (%s): install it, or pass --remote-python" % e)
+try:
+    load_bundle(sys.argv[1])
+except BundleError as e:
+    sys.exit(str(e))
+'
+verify() {  # verify DIR: DIR's files match its SHA256SUMS (else $why says which do not)
+    [ -f "$1/SHA256SUMS" ] || { why="it has no SHA256SUMS"; return 1; }
+    why=$(cd "$1" && sha256sum -c --strict --quiet SHA256SUMS 2>&1) && return 0
+    why=$(printf '%s' "$why" | tr '\n' ' '); return 1
+}
+loads() {  # loads DIR PYTHON...: the robot's reader accepts DIR (else $why says why)
+    d=$1; shift
+    [ $# -gt 0 ] || die "no Python command given for the robot's bundle reader"
+    why=$("$@" -c "$READER" "$d" 2>&1) && return 0
+    why="$*: $(printf '%s' "$why" | tr '\n' ' ')"; return 1
+}
 flip() {  # flip current to releases/$1, previous to the old current (previous first: a kill between is harmless)
     new="releases/$1"
     old=$(readlink current 2>/dev/null || true)
@@ -55,31 +91,47 @@ flip() {  # flip current to releases/$1, previous to the old current (previous f
     fi
     ln -sfn "$new" .current.new && mv -Tf .current.new current
 }
-if [ "$cmd" = prepare ]; then mkdir -p "$root/releases" "$root/.staging"; fi
+if [ "$cmd" = prepare ]; then  # prepare ROOT STAGING_NAME CREATE(0|1)
+    if [ ! -d "$root" ]; then
+        [ -e "$root" ] && bad "$root exists and is not a folder"
+        [ "$4" = 1 ] || bad "$root does not exist; check the path, or pass --create to make it"
+        mkdir -p "$root"
+        echo "created=$root"
+    fi
+    mkdir -p "$root/releases" "$root/.staging"
+fi
 if ! cd "$root" 2>/dev/null; then
     [ "$cmd" = status ] && exit 0
     die "$root does not exist (nothing shipped there yet)"
 fi
 case "$cmd" in
-prepare)  # prepare ROOT STAGING_NAME
+prepare)
     for d in .staging/* .staging/.[!.]*; do [ -e "$d" ] && rm -rf -- "$d"; done  # stale uploads of killed ships
     mkdir -- ".staging/$3"
     ;;
-commit)  # commit ROOT ID STAGING_NAME
-    id=$3; st=".staging/$4"
+discard)  # discard ROOT STAGING_NAME (after a failed upload)
+    rm -rf -- ".staging/$3"
+    exit 0
+    ;;
+commit)  # commit ROOT ID STAGING_NAME PYTHON...
+    id=$3; st=".staging/$4"; shift 4
     [ -d "$st" ] || die "staging folder $root/$st is missing"
-    (cd "$st" && sha256sum -c --strict --quiet SHA256SUMS) || { rm -rf -- "$st"; die "checksum mismatch in $root/$st; staged files discarded, current release unchanged"; }
+    verify "$st" || { rm -rf -- "$st"; die "checksum mismatch in $root/$st ($why); staged files discarded, current release unchanged"; }
+    loads "$st" "$@" || { rm -rf -- "$st"; die "the robot's bundle reader refuses the staged release ($why); staged files discarded, current release unchanged"; }
     if [ -d "releases/$id" ]; then
-        (cd "releases/$id" && sha256sum -c --strict --quiet SHA256SUMS) || die "releases/$id exists but fails its checksums; remove it by hand"
+        verify "releases/$id" || die "releases/$id exists but fails its checksums ($why); remove it by hand, current release unchanged"
         rm -rf -- "$st"
     else
         mv -T -- "$st" "releases/$id"
     fi
     flip "$id"
     ;;
-rollback)
+rollback)  # rollback ROOT PYTHON...
+    shift 2
     prev=$(readlink previous 2>/dev/null) || die "no previous release at $root (nothing to roll back to)"
-    [ -d "$prev" ] || die "previous release $prev is missing at $root"
+    [ -d "$prev" ] || die "previous release $root/$prev is missing; current release unchanged"
+    verify "$prev" || die "previous release $root/$prev fails its checksums ($why); refusing to roll back to it, current release unchanged (ship a good bundle instead)"
+    loads "$prev" "$@" || die "previous release $root/$prev does not load with the robot's bundle reader ($why); refusing to roll back to it, current release unchanged"
     cur=$(readlink current 2>/dev/null || true)
     ln -sfn "$prev" .current.new && mv -Tf .current.new current
     if [ -n "$cur" ]; then ln -sfn "$cur" .previous.new && mv -Tf .previous.new previous; fi
@@ -99,6 +151,10 @@ class ShipError(RuntimeError):
     """A ship or rollback failed; the robot's ``current`` release is unchanged unless the message says otherwise."""
 
 
+class ShipInputError(ShipError):
+    """The bundle, the destination or an option is wrong; nothing was touched (exit status 2)."""
+
+
 @dataclass(frozen=True)
 class Target:
     host: str | None  # [user@]host for ssh, None for a local folder
@@ -107,11 +163,19 @@ class Target:
     @classmethod
     def parse(cls, dest: str) -> "Target":
         """scp's rule: ``[user@]host:path`` when a colon comes before any slash; otherwise a local path."""
+        if not dest.strip():
+            raise ShipInputError("--to is empty: give a local folder or [user@]host:path")
         m = re.match(r"^([^/:]+):(.*)$", dest)
         if m and not Path(dest).exists():
-            if not m.group(2):
-                raise ShipError(f"--to {dest!r}: give a folder after the colon, e.g. {m.group(1)}:ferry")
-            return cls(m.group(1), m.group(2))
+            host, path = m.groups()
+            if host.startswith("-"):
+                raise ShipInputError(f"--to {dest!r}: host {host!r} starts with '-', which ssh would read as an "
+                                     f"option; refusing it (give [user@]host:path)")
+            if re.search(r"\s", host):
+                raise ShipInputError(f"--to {dest!r}: host {host!r} contains white space")
+            if not path:
+                raise ShipInputError(f"--to {dest!r}: give a folder after the colon, e.g. {host}:ferry")
+            return cls(host, "./" + path if path.startswith("-") else path)
         return cls(None, str(Path(dest).resolve()))
 
     def __str__(self) -> str:
@@ -124,12 +188,20 @@ class ShipConfig:
     bwlimit_kbits: int | None = None  # scp -l (Kbit/s), for a robot on Wi-Fi
     connect_timeout_s: int = 10
     timeout_s: float = 600.0
+    remote_python: str = "python3"  # the robot's Python with ferry_robot (a command line, e.g. "env PYTHONPATH=...
+    #                                 python3"); runs the runtime's bundle reader there. A local DEST uses this Python.
 
     def __post_init__(self) -> None:
         if self.bwlimit_kbits is not None and self.bwlimit_kbits <= 0:
-            raise ShipError(f"bwlimit must be > 0 Kbit/s, got {self.bwlimit_kbits}")
+            raise ShipInputError(f"--bwlimit must be > 0 Kbit/s, got {self.bwlimit_kbits}")
         if self.ssh_config is not None and not Path(self.ssh_config).is_file():
-            raise ShipError(f"ssh config {self.ssh_config} does not exist")
+            raise ShipInputError(f"--ssh-config {self.ssh_config}: no such file")
+        try:
+            words = shlex.split(self.remote_python)
+        except ValueError as e:
+            raise ShipInputError(f"--remote-python {self.remote_python!r}: {e}") from None
+        if not words:
+            raise ShipInputError("--remote-python is empty: give the robot's Python command, e.g. python3")
 
     def ssh_opts(self) -> list[str]:
         opts = ["-o", "BatchMode=yes", "-o", f"ConnectTimeout={self.connect_timeout_s}",
@@ -137,16 +209,43 @@ class ShipConfig:
         return (["-F", self.ssh_config] if self.ssh_config else []) + opts
 
 
+def _reader(target: Target, cfg: ShipConfig) -> list[str]:
+    """The Python command that runs the robot's bundle reader on the receiving side."""
+    return shlex.split(cfg.remote_python) if target.host else [sys.executable]
+
+
+def _run(cmd: list[str], cfg: ShipConfig, what: str, **kw: Any) -> subprocess.CompletedProcess:
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=cfg.timeout_s, **kw)
+    except FileNotFoundError:
+        raise ShipError(f"{cmd[0]} is not installed here (apt-get install openssh-client coreutils)") from None
+    except subprocess.TimeoutExpired:
+        raise ShipError(f"{what} ran past {cfg.timeout_s:.0f} s and was stopped; check the link to the robot, "
+                        f"then `--status` to see which release is current") from None
+
+
+def _one_line(stderr: str) -> str:
+    """Our script's own messages when it gave any (ssh's banner noise dropped), else all of stderr on one line."""
+    lines = [ln.strip() for ln in stderr.strip().splitlines() if ln.strip()]
+    ours = [ln[len("ferry-ship: "):] for ln in lines if ln.startswith("ferry-ship: ")]
+    return "; ".join(ours or lines) or "no message"
+
+
 def _remote(target: Target, cfg: ShipConfig, *args: str) -> dict[str, Any]:
     if target.host is None:
         cmd = ["sh", "-c", REMOTE_SH, "ferry-ship", *args]
-        proc = subprocess.run(cmd, input=None, capture_output=True, text=True, timeout=cfg.timeout_s)
+        here = str(Path(ferry_robot.__file__).resolve().parents[1])  # this Python reads with this checkout's runtime
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
+        proc = _run(cmd, cfg, f"{args[0]} at {target}", env=env)
     else:
         remote = "sh -s -- " + " ".join(shlex.quote(a) for a in args)
-        cmd = ["ssh", *cfg.ssh_opts(), target.host, remote]
-        proc = subprocess.run(cmd, input=REMOTE_SH, capture_output=True, text=True, timeout=cfg.timeout_s)
+        cmd = ["ssh", *cfg.ssh_opts(), "--", target.host, remote]
+        proc = _run(cmd, cfg, f"{args[0]} at {target}", input=REMOTE_SH)
+    if proc.returncode == 4:
+        raise ShipInputError(_one_line(proc.stderr))  # names the folder and the fix
     if proc.returncode != 0:
-        raise ShipError(f"{target}: {args[0]} failed (exit {proc.returncode}): {proc.stderr.strip()}")
+        code = "" if proc.returncode == 3 else f" (exit {proc.returncode})"
+        raise ShipError(f"{target}: {args[0]} failed{code}: {_one_line(proc.stderr)}")
     state: dict[str, Any] = {"releases": []}
     for line in proc.stdout.splitlines():
         k, _, v = line.partition("=")
@@ -154,57 +253,84 @@ def _remote(target: Target, cfg: ShipConfig, *args: str) -> dict[str, Any]:
             state["releases"].append(v)
         elif k in ("current", "previous"):
             state[k] = v or None
+        elif k == "created":
+            state["created"] = True
     return state
 
 
 def _upload(target: Target, cfg: ShipConfig, files: list[Path], staging: str) -> None:
-    """Copy ``files`` into ``ROOT/.staging/<staging>/`` on the target."""
+    """Copy ``files`` into ``ROOT/.staging/<staging>/`` on the target; a failed copy removes that folder."""
     if target.host is None:
         dst = Path(target.path) / ".staging" / staging
-        for f in files:
-            shutil.copyfile(f, dst / f.name)
+        try:
+            for f in files:
+                shutil.copyfile(f, dst / f.name)
+        except OSError as e:
+            shutil.rmtree(dst, ignore_errors=True)
+            raise ShipError(f"{target}: upload failed ({e.strerror or e}: {e.filename}); staged files removed, "
+                            f"the current release is unchanged") from None
         return
-    cmd = ["scp", "-q", *cfg.ssh_opts(), *(["-l", str(cfg.bwlimit_kbits)] if cfg.bwlimit_kbits else []),
+    cmd = ["scp", "-q", *cfg.ssh_opts(), *(["-l", str(cfg.bwlimit_kbits)] if cfg.bwlimit_kbits else []), "--",
            *[str(f) for f in files], f"{target.host}:{target.path.rstrip('/')}/.staging/{staging}/"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=cfg.timeout_s)
+    proc = _run(cmd, cfg, f"upload to {target}")
     if proc.returncode != 0:
-        raise ShipError(f"{target}: upload failed (exit {proc.returncode}): {proc.stderr.strip()}; "
+        try:
+            _remote(target, cfg, "discard", target.path, staging)
+        except ShipError:
+            pass  # the link is down: the next ship removes the stale folder
+        raise ShipError(f"{target}: upload failed (exit {proc.returncode}): {_one_line(proc.stderr)}; "
                         f"the current release is unchanged")
 
 
-def ship(bundle_dir: str | Path, dest: str, cfg: ShipConfig = ShipConfig()) -> dict[str, Any]:
-    """Install the bundle at ``dest`` and make it current; returns the target's state after the flip."""
+def _files(b: Any) -> list[str]:
+    """The bundle's files (bare names, as the runtime's reader checked them), none of them the release's own."""
+    names = list(b.files)
+    if SUMS in names:
+        raise ShipInputError(f"{b.root}: the manifest names a file {SUMS!r}, which collides with the release's own "
+                             f"checksum file; rewrite the bundle with export.release")
+    return names
+
+
+def ship(bundle_dir: str | Path, dest: str, cfg: ShipConfig = ShipConfig(), *, create: bool = False) -> dict[str, Any]:
+    """Install the bundle at ``dest`` and make it current; returns the target's state after the flip.
+
+    ``create``: make ``dest`` when it does not exist (otherwise that is a :class:`ShipInputError`)."""
+    target = Target.parse(dest)
     try:
         b = load_bundle(str(bundle_dir))  # size + sha256 of model.onnx against the manifest
     except BundleError as e:
-        raise ShipError(f"refusing to ship an invalid bundle: {e}") from e
+        raise ShipInputError(f"refusing to ship an invalid bundle: {e}") from None
     root = Path(b.root)
-    files = [Path(b.model_path), root / MANIFEST]
+    files = [root / n for n in _files(b)]  # model, detector (+ licence), manifest
     sums = {f.name: sha256_file(f) for f in files}
-    if sums[Path(b.model_path).name] != b.manifest["model"]["sha256"]:
+    model_name = b.manifest["model"]["file"]
+    if sums[model_name] != b.manifest["model"]["sha256"]:
         raise ShipError(f"{bundle_dir}: model changed while reading it")
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", b.name)
-    rid = f"{safe}-{sums[Path(b.model_path).name][:12]}-{sums[MANIFEST][:8]}"
-    target = Target.parse(dest)
+    rid = f"{safe}-{sums[model_name][:12]}-{sums[MANIFEST][:8]}"
     staging = f"{rid}.{secrets.token_hex(4)}"
-    import tempfile
-
     with tempfile.TemporaryDirectory(prefix="ferry-ship-") as td:
         sums_file = Path(td) / SUMS
         sums_file.write_text("".join(f"{h}  {n}\n" for n, h in sums.items()))
         log.info("ship: %s -> %s (release %s)", root, target, rid)
-        _remote(target, cfg, "prepare", target.path, staging)
+        prepared = _remote(target, cfg, "prepare", target.path, staging, "1" if create else "0")
+        if prepared.get("created"):
+            log.info("ship: created %s (--create)", target)
         _upload(target, cfg, files + [sums_file], staging)
-        state = _remote(target, cfg, "commit", target.path, rid, staging)
+        state = _remote(target, cfg, "commit", target.path, rid, staging, *_reader(target, cfg))
     state["release"] = rid
     state["dest"] = str(target)
+    if prepared.get("created"):
+        state["created"] = True
     log.info("ship: %s current -> %s (previous %s)", target, state.get("current"), state.get("previous"))
     return state
 
 
 def rollback(dest: str, cfg: ShipConfig = ShipConfig()) -> dict[str, Any]:
+    """Make the previous release current again, after checking its checksums and loading it with the robot's
+    reader; a release that fails either is refused and ``current`` is left as it is."""
     target = Target.parse(dest)
-    state = _remote(target, cfg, "rollback", target.path)
+    state = _remote(target, cfg, "rollback", target.path, *_reader(target, cfg))
     state["dest"] = str(target)
     log.info("ship: rolled back %s: current -> %s (previous %s)", target, state.get("current"), state.get("previous"))
     return state
@@ -219,23 +345,28 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ferry-ship", description=__doc__.splitlines()[0])
     ap.add_argument("--to", required=True, metavar="DEST", help="local folder or [user@]host:path")
     ap.add_argument("--bundle", default=DEFAULT_BUNDLE, help="release bundle folder (model.onnx + manifest.json)")
+    ap.add_argument("--create", action="store_true", help="create DEST if it does not exist yet")
     g = ap.add_mutually_exclusive_group()
-    g.add_argument("--rollback", action="store_true", help="make the previous release current again")
+    g.add_argument("--rollback", action="store_true", help="make the previous release current again (verified)")
     g.add_argument("--status", action="store_true", help="print current/previous/releases at DEST")
     ap.add_argument("--ssh-config", help="ssh -F FILE (host alias, port, identity, known_hosts)")
     ap.add_argument("--bwlimit", type=int, metavar="KBITS", help="limit the upload to KBITS Kbit/s (scp -l)")
+    ap.add_argument("--remote-python", default="python3", metavar="CMD",
+                    help="the robot's Python that has ferry_robot, for its bundle reader (default: python3)")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-                        datefmt="%H:%M:%S", stream=sys.stderr)
+    setup_logging()
     try:
-        cfg = ShipConfig(ssh_config=args.ssh_config, bwlimit_kbits=args.bwlimit)
+        cfg = ShipConfig(ssh_config=args.ssh_config, bwlimit_kbits=args.bwlimit, remote_python=args.remote_python)
         if args.rollback:
             state = rollback(args.to, cfg)
         elif args.status:
             state = status(args.to, cfg)
         else:
-            state = ship(args.bundle, args.to, cfg)
-    except (ShipError, subprocess.TimeoutExpired) as e:
+            state = ship(args.bundle, args.to, cfg, create=args.create)
+    except ShipInputError as e:
+        log.error("ship: %s", e)
+        return 2
+    except (ShipError, OSError) as e:
         log.error("ship: %s", e)
         return 1
     print(json.dumps(state))

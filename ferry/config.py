@@ -1,14 +1,24 @@
-"""Typed configs from TOML/dicts: nested dataclasses, unknown keys are errors naming the key and the file."""
+"""Typed configs from TOML/dicts (nested dataclasses, unknown keys are errors naming the key and the file), the
+one logging setup, and the one CLI every stage's ``main()`` is: ``--config/--set/--out`` plus its input artifacts.
+
+Ground floor: imports nothing of ours.
+"""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
+import logging
+import sys
 import tomllib
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Callable, NamedTuple, Sequence, TypeVar
 
 T = TypeVar("T")
+log = logging.getLogger(__name__)
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
 class ConfigError(ValueError):
@@ -83,12 +93,28 @@ def _coerce(t: Any, v: Any, where: str) -> Any:
     return v
 
 
-def load_toml(cls: type[T], path: str | Path, section: str | None = None) -> T:
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The TOML file as a dict; a missing, unreadable or invalid file is a one-line ConfigError naming it."""
     path = Path(path)
     try:
-        d = tomllib.loads(path.read_text())
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, expected a TOML file") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text, expected a TOML file ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read it ({e.strerror})") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: invalid TOML ({e})") from e
+        raise ConfigError(f"{path}: invalid TOML ({e})") from None
+
+
+def load_toml(cls: type[T], path: str | Path, section: str | None = None) -> T:
+    path = Path(path)
+    d = read_toml(path)
     if section is not None:
         d = d.get(section, {})
     return from_dict(cls, d, str(path) + (f" [{section}]" if section else ""))
@@ -117,3 +143,68 @@ def apply_overrides(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
 
 def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
+
+
+def config_from_args(cls: type[T], path: str | None, overrides: Sequence[str] = ()) -> T:
+    """``cls`` from an optional TOML file with ``--set key=value`` overrides on top; errors name the file."""
+    d = read_toml(path) if path else {}
+    return from_dict(cls, apply_overrides(d, list(overrides)), str(path) if path else "defaults")
+
+
+# ------------------------------------------------------------------------------------------------ logging + CLI
+def setup_logging(level: int = logging.INFO) -> None:
+    """Human logs to stderr, one format for every command (a no-op when logging is already configured)."""
+    logging.basicConfig(level=level, format=LOG_FORMAT, datefmt="%H:%M:%S", stream=sys.stderr)
+
+
+class Input(NamedTuple):
+    """An input artifact of a stage's CLI: ``--flag PATH`` loaded with the stage's ``load``."""
+    flag: str  # "--src"; the stage receives it positionally when required, as keyword ``src`` when optional
+    help: str
+    required: bool = True
+
+    @property
+    def dest(self) -> str:
+        return self.flag.lstrip("-").replace("-", "_")
+
+
+def stage_main(config_class: type, function: Callable[..., Any], argv: Sequence[str] | None = None, *,
+               prog: str, description: str, out: str, inputs: Sequence[Input] = (),
+               load: Callable[[str], Any] | None = None, config_help: str = "TOML with the stage's config keys",
+               set_example: str = "key=value", summary: Callable[[Any], dict[str, Any] | str] | None = None,
+               errors: tuple[type[BaseException], ...] = ()) -> int:
+    """The CLI of a stage ``function(*required_inputs, cfg, out_dir, **optional_inputs) -> result``.
+
+    ``--config FILE`` and ``--set KEY=VALUE`` build ``config_class`` (:func:`config_from_args`); every ``inputs``
+    flag is read with ``load`` (e.g. ``Artifact.load``); ``--out`` is the output folder. A bad config or input is
+    one logged line and exit 2, before any work; an error of a type in ``errors`` raised by the stage is one logged
+    line and exit 1. On success ``summary(result)`` is printed as the last stdout line (JSON for a dict); a
+    ``None`` result (a non-zero torchrun rank) prints nothing. Returns the exit status."""
+    ap = argparse.ArgumentParser(prog=prog, description=description)
+    for i in inputs:
+        ap.add_argument(i.flag, dest=i.dest, required=i.required, metavar="PATH", help=i.help)
+    ap.add_argument("--config", metavar="FILE", help=config_help)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=f"override, e.g. {set_example}")
+    ap.add_argument("--out", default=out, metavar="DIR", help=f"output folder (default: {out})")
+    args = ap.parse_args(argv)
+    setup_logging()
+    if inputs and load is None:
+        raise TypeError("stage_main: inputs need a load function")
+    try:
+        cfg = config_from_args(config_class, args.config, args.set)
+        loaded = {i.dest: load(getattr(args, i.dest)) for i in inputs  # type: ignore[misc]
+                  if getattr(args, i.dest) is not None}
+    except (ConfigError, ValueError, OSError) as e:
+        log.error("%s: %s", prog, e)
+        return 2
+    positional = [loaded[i.dest] for i in inputs if i.required]
+    optional = {i.dest: loaded.get(i.dest) for i in inputs if not i.required}
+    try:
+        result = function(*positional, cfg, Path(args.out), **optional)
+    except errors as e:
+        log.error("%s: %s", prog, e)
+        return 1
+    if result is not None and summary is not None:
+        line = summary(result)
+        print(line if isinstance(line, str) else json.dumps(line))
+    return 0

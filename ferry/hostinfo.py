@@ -1,8 +1,21 @@
-"""The host's CPU model and ISA flags, read from /proc/cpuinfo (stdlib only: latency workers import it)."""
+"""The host: CPU model, the ISA flags that matter to our kernels, and the hardware record every stage writes.
+
+Stdlib only at import (the latency workers import it); :func:`hardware` reads torch's thread count when torch is
+installed. Ground floor: imports nothing of ours.
+"""
 
 from __future__ import annotations
 
+import os
+import platform
 from pathlib import Path
+from typing import Any, Iterable
+
+# The one list of ISA flags we record, oldest first: SIMD widths (AVX2/AVX-512, FMA, F16C) decide fp32 speed; VNNI
+# and AMX decide whether ORT's int8 kernels saturate (export.quantize.TARGETS); BF16 decides torch's bf16 training.
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni",
+             "avx512_bf16", "amx_bf16", "amx_int8")
+
 
 def cpu_model_and_flags() -> tuple[str, list[str]]:
     """("model name" of the first CPU, its flags); ("unknown", []) where /proc/cpuinfo is missing."""
@@ -16,3 +29,23 @@ def cpu_model_and_flags() -> tuple[str, list[str]]:
     except OSError:
         pass
     return model, flags
+
+
+def isa(flags: Iterable[str] | None = None) -> list[str]:
+    """The :data:`ISA_FLAGS` present in ``flags`` (default: this host's), in :data:`ISA_FLAGS` order."""
+    have = set(cpu_model_and_flags()[1] if flags is None else flags)
+    return [f for f in ISA_FLAGS if f in have]
+
+
+def hardware() -> dict[str, Any]:
+    """The record's ``hardware``: CPU model, ISA flags, logical cores, torch's intra-op threads (None without
+    torch) and the machine type."""
+    model_name, flags = cpu_model_and_flags()
+    try:
+        import torch
+
+        threads: int | None = torch.get_num_threads()
+    except ImportError:
+        threads = None
+    return {"cpu": model_name, "isa": isa(flags), "cores": os.cpu_count(), "torch_threads": threads,
+            "machine": platform.machine()}

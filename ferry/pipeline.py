@@ -3,6 +3,12 @@
 teacher (trained when the recipe's teacher checkpoint is missing) → distill → prune → export → quantize.
 Every stage writes its file and Artifact record under ``out_dir/<stage>/``; a rerun resumes training where it
 stopped and skips stages whose output already exists for the same input.
+
+The whole recipe is typed and checked when it loads — every stage table, ``[prune]``, ``[export]`` and
+``[quantize]`` included — so a typo or a wrong type is reported before anything trains. An empty data source in
+a later stage's table (``[prune.data] source``, ``[export] parity_source``, ``[quantize] calib_source``) and
+``[prune] cache_epochs = 0`` mean "the recipe's": the data ``[distill]`` resolved, and the distill cache's epochs
+(so the prune stage reuses the teacher logits distill cached).
 """
 
 from __future__ import annotations
@@ -10,16 +16,18 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
+from export.onnx_export import ExportConfig, export
+from export.quantize import QuantizeConfig, quantize
 from ferry import config as cfgio
+from ferry.data import DataError, resolve_data_dir
 from ferry.splits import resolve_source
-from models.artifact import Artifact
+from models.artifact import Artifact, ArtifactError
 from optimize.distill import DistillConfig, distill
-from optimize.teacher import TeacherConfig, setup_logging, train_teacher
+from optimize.prune import PruneConfig, prune
+from optimize.teacher import TeacherConfig, train_teacher
 
 log = logging.getLogger(__name__)
 
@@ -33,9 +41,9 @@ class Recipe:
     stages: tuple[str, ...] = ("distill", "prune", "export", "quantize")
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
-    prune: dict[str, Any] = field(default_factory=dict)  # optimize.prune.PruneConfig fields
-    export: dict[str, Any] = field(default_factory=dict)  # export.onnx_export.ExportConfig fields
-    quantize: dict[str, Any] = field(default_factory=dict)  # export.quantize.QuantizeConfig fields
+    prune: PruneConfig = field(default_factory=PruneConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+    quantize: QuantizeConfig = field(default_factory=QuantizeConfig)
 
     def __post_init__(self) -> None:
         bad = [s for s in self.stages if s not in STAGES[1:]]
@@ -48,9 +56,16 @@ class Recipe:
 
 
 def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
-    path = Path(path)
-    d = tomllib.loads(path.read_text())
-    return cfgio.from_dict(Recipe, cfgio.apply_overrides(d, list(overrides)), str(path))
+    """The typed recipe; a missing or invalid file, an unknown key or a bad value anywhere is a ConfigError."""
+    return cfgio.from_dict(Recipe, cfgio.apply_overrides(cfgio.read_toml(path), list(overrides)), str(path))
+
+
+def stage_configs(recipe: Recipe, source: str) -> tuple[PruneConfig, ExportConfig, QuantizeConfig]:
+    """The later stages' configs with what they inherit from the recipe filled in (see the module's doc)."""
+    p, e, q = recipe.prune, recipe.export, recipe.quantize
+    p = replace(p, data=replace(p.data, source=p.data.source or source),
+                cache_epochs=p.cache_epochs or recipe.distill.cache_epochs or recipe.distill.loop.epochs)
+    return p, replace(e, parity_source=e.parity_source or source), replace(q, calib_source=q.calib_source or source)
 
 
 def run(recipe: Recipe) -> dict[str, Artifact]:
@@ -70,45 +85,17 @@ def run(recipe: Recipe) -> dict[str, Artifact]:
     last = arts["teacher"]
     if "distill" in recipe.stages:
         last = arts["distill"] = distill(last, recipe.distill, out / "student")
-    defaults = {  # what the later stages inherit from the recipe unless their table says otherwise
-        "prune": {"data": {"source": str(source)}, "cache_epochs": recipe.distill.cache_epochs or
-                  recipe.distill.loop.epochs},
-        "export": {"parity_source": str(source)},
-        "quantize": {"calib_source": str(source)},
-    }
-    for stage in ("prune", "export", "quantize"):
-        if stage not in recipe.stages:
-            continue
-        cfg = _merge(defaults[stage], getattr(recipe, stage))
-        last = arts[stage] = _run_optional(stage, last, cfg, out, arts["teacher"])
+    prune_cfg, export_cfg, quantize_cfg = stage_configs(recipe, str(source))
+    if "prune" in recipe.stages:
+        last = arts["prune"] = prune(last, prune_cfg, out / "pruned", teacher=arts["teacher"])
+    if "export" in recipe.stages:
+        last = arts["export"] = export(last, export_cfg, out / "onnx")
+    if "quantize" in recipe.stages:
+        last = arts["quantize"] = quantize(last, quantize_cfg, out / "int8")
     summary = {k: {"path": str(a.path), "sha256": a.sha256[:12],
                    "test_accuracy": a.metrics.get("test", {}).get("accuracy")} for k, a in arts.items()}
     log.info("pipeline: done: %s", json.dumps(summary))
     return arts
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def _run_optional(stage: str, src: Artifact, cfg_dict: dict[str, Any], out: Path, teacher: Artifact) -> Artifact:
-    if stage == "prune":
-        from optimize import prune as mod
-
-        cfg = cfgio.from_dict(mod.PruneConfig, cfg_dict, "recipe [prune]")
-        return mod.prune(src, cfg, out / "pruned", teacher=teacher)
-    if stage == "export":
-        from export import onnx_export as mod
-
-        cfg = cfgio.from_dict(mod.ExportConfig, cfg_dict, "recipe [export]")
-        return mod.export(src, cfg, out / "onnx")
-    from export import quantize as mod
-
-    cfg = cfgio.from_dict(mod.QuantizeConfig, cfg_dict, "recipe [quantize]")
-    return mod.quantize(src, cfg, out / "int8")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,10 +106,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override, e.g. distill.loop.epochs=3")
     args = ap.parse_args(argv)
-    setup_logging()
-    recipe = load_recipe(args.recipe, args.set)
-    if args.data:
-        recipe = recipe.with_data(args.data)
+    cfgio.setup_logging()
+    try:
+        recipe = load_recipe(args.recipe, args.set)
+        if args.data:
+            recipe = recipe.with_data(args.data)
+        resolve_data_dir(recipe.distill.data.source or None)  # a mistyped --data: said now, not after the teacher
+        tck = Path(recipe.teacher_checkpoint) if recipe.teacher_checkpoint else None
+        if tck is not None and tck.exists():
+            Artifact.load(tck)  # a broken teacher record is bad input too: say so before anything runs
+    except (cfgio.ConfigError, DataError, ArtifactError) as e:
+        log.error("pipeline: %s", e)
+        return 2
     arts = run(recipe)
     print(json.dumps({k: str(a.record_path) for k, a in arts.items()}))
     return 0

@@ -1,8 +1,24 @@
-"""Release bundles: a folder with ``model.onnx`` and ``manifest.json`` ("ferry.release/1") that describes itself.
+"""Release bundles: a folder with ``model.onnx``, the face detector and ``manifest.json`` ("ferry.release/1").
 
 The manifest alone says how to turn a face crop into the model's input and its output into labels, so a program
 with only onnxruntime, numpy and opencv can reproduce the reported accuracy. This module reads and validates it;
 ``export.bundle`` writes it. Python 3.8 compatible.
+
+Optional blocks (absent in older bundles):
+
+- ``detector``: the face detector the release was checked with, a file in the bundle::
+
+      {"name": "yunet", "file": "face_detection_yunet_2023mar.onnx", "sha256": ..., "size_bytes": ...,
+       "license_file": "face_detection_yunet_2023mar.LICENSE", "input_width": 320, "score_threshold": 0.6,
+       "nms_threshold": 0.3, "top_k": 50, "min_size": 48, "source": ..., "license": ...}
+
+  ``input_width``: frames wider than this are downscaled to it (aspect kept) and YuNet's input size is set to the
+  result (0: full resolution). Absent: the runtime uses the YuNet copy vendored in ``ferry_robot/models/``.
+- ``tta``: ``{"mode": "none" | "flip" | "tencrop", "merge": ferry_robot.tta.MERGE}`` — test-time augmentation the
+  classifier applies (absent: none).
+
+Every file the manifest names is a bare file name inside the bundle folder (no folders, no ``..``, not absolute),
+and each is checked for size and sha256 at load.
 """
 
 from __future__ import annotations
@@ -10,13 +26,20 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
+from ferry_robot import tta as tta_mod
 from ferry_robot.preprocess import ContractError, Preprocess
 
 FORMAT = "ferry.release/1"
 MANIFEST = "manifest.json"
 _INPUT_KEYS = ("name", "shape", "dtype", "layout", "color", "size", "interpolation", "scale", "mean", "std")
+_SECTIONS = {"model": dict, "input": dict, "output": dict, "labels": list, "metrics": dict, "profile": dict,
+             "lineage": list}
+DETECTOR_KEYS = {"name", "file", "sha256", "size_bytes", "license_file", "input_width", "score_threshold",
+                 "nms_threshold", "top_k", "min_size", "source", "license"}
+_DETECTOR_REQUIRED = ("name", "file", "sha256", "size_bytes", "input_width", "score_threshold", "nms_threshold")
+TTA_KEYS = {"mode", "merge"}
 
 
 class BundleError(ValueError):
@@ -31,22 +54,96 @@ def _sha256(path: str) -> str:
     return h.hexdigest()
 
 
+def bare_name_problem(name: Any, what: str) -> Optional[str]:
+    """Why ``name`` is not a bare file name inside the bundle folder, or None."""
+    if not isinstance(name, str) or not name:
+        return "{} must be a file name (a non-empty string), got {!r}".format(what, name)
+    if (name in (".", "..") or "/" in name or "\\" in name or os.path.isabs(name) or "\0" in name
+            or os.path.basename(name) != name):
+        return ("{} is {!r}: it must be a bare file name inside the bundle folder (no folders, no '..', not "
+                "absolute), e.g. 'model.onnx'".format(what, name))
+    return None
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _detector_problems(d: Any) -> List[str]:
+    if not isinstance(d, dict):
+        return ["detector must be an object, got {}".format(type(d).__name__)]
+    problems = []
+    unknown = sorted(set(d) - DETECTOR_KEYS)
+    if unknown:
+        problems.append("detector has unknown keys {}; allowed: {}".format(unknown, sorted(DETECTOR_KEYS)))
+    for k in _DETECTOR_REQUIRED:
+        if k not in d:
+            problems.append("detector.{} is missing".format(k))
+    if "name" in d and d["name"] != "yunet":
+        problems.append("detector.name must be 'yunet' (the Haar cascade ships with OpenCV and needs no block), got "
+                        "{!r}".format(d["name"]))
+    for k in ("file", "license_file"):
+        if k in d:
+            p = bare_name_problem(d[k], "detector." + k)
+            if p:
+                problems.append(p)
+    if "sha256" in d and not (isinstance(d["sha256"], str) and len(d["sha256"]) == 64):
+        problems.append("detector.sha256 must be 64 hex digits, got {!r}".format(d["sha256"]))
+    for k, lo in (("size_bytes", 1), ("input_width", 0), ("top_k", 1), ("min_size", 1)):
+        if k in d and not (isinstance(d[k], int) and not isinstance(d[k], bool) and d[k] >= lo):
+            problems.append("detector.{} must be an integer >= {}, got {!r}".format(k, lo, d[k]))
+    for k in ("score_threshold", "nms_threshold"):
+        if k in d and not (_number(d[k]) and 0.0 < d[k] < 1.0):
+            problems.append("detector.{} must be a number in (0, 1), got {!r}".format(k, d[k]))
+    return problems
+
+
+def _tta_problems(t: Any) -> List[str]:
+    if not isinstance(t, dict):
+        return ["tta must be an object {{\"mode\": ..., \"merge\": ...}}, got {}".format(type(t).__name__)]
+    problems = []
+    unknown = sorted(set(t) - TTA_KEYS)
+    if unknown:
+        problems.append("tta has unknown keys {}; allowed: {}".format(unknown, sorted(TTA_KEYS)))
+    if t.get("mode") not in tta_mod.MODES:
+        problems.append("tta.mode must be one of {}, got {!r}".format(list(tta_mod.MODES), t.get("mode")))
+    if t.get("merge", tta_mod.MERGE) != tta_mod.MERGE:
+        problems.append("tta.merge is {!r}; this runtime merges views only by {!r}".format(t.get("merge"),
+                                                                                          tta_mod.MERGE))
+    return problems
+
+
 def validate_manifest(m: Dict[str, Any], where: str = "manifest") -> None:
     """Raise BundleError listing every problem of a manifest dict (files are not checked here)."""
     problems: List[str] = []
     if not isinstance(m, dict):
-        raise BundleError("{}: manifest must be a JSON object".format(where))
+        raise BundleError("{}: manifest must be a JSON object, got {}".format(where, type(m).__name__))
     if m.get("format") != FORMAT:
         problems.append("format is {!r}, expected {!r}".format(m.get("format"), FORMAT))
-    for key in ("name", "model", "input", "output", "labels", "metrics", "profile", "lineage"):
+    if "name" not in m:
+        problems.append("missing 'name'")
+    elif not isinstance(m["name"], str) or not m["name"]:
+        problems.append("name must be a non-empty string, got {!r}".format(m["name"]))
+    for key, typ in _SECTIONS.items():
         if key not in m:
             problems.append("missing {!r}".format(key))
-    model = m.get("model", {})
+        elif not isinstance(m[key], typ):
+            problems.append("{} must be a JSON {}, got {}".format(key, "object" if typ is dict else "list",
+                                                                  type(m[key]).__name__))
+    model = m.get("model")
     if isinstance(model, dict):
         for k in ("file", "sha256", "size_bytes"):
             if k not in model:
                 problems.append("model.{} is missing".format(k))
-    inp = m.get("input", {})
+        if "file" in model:
+            p = bare_name_problem(model["file"], "model.file")
+            if p:
+                problems.append(p)
+        if "size_bytes" in model and not (isinstance(model["size_bytes"], int) and model["size_bytes"] > 0):
+            problems.append("model.size_bytes must be a positive integer, got {!r}".format(model["size_bytes"]))
+        if "sha256" in model and not isinstance(model["sha256"], str):
+            problems.append("model.sha256 must be a string, got {!r}".format(model["sha256"]))
+    inp = m.get("input")
     if isinstance(inp, dict):
         for k in _INPUT_KEYS:
             if k not in inp:
@@ -55,26 +152,40 @@ def validate_manifest(m: Dict[str, Any], where: str = "manifest") -> None:
             problems.append("input.layout must be 'NCHW', got {!r}".format(inp.get("layout")))
         if inp.get("dtype", "float32") != "float32":
             problems.append("input.dtype must be 'float32', got {!r}".format(inp.get("dtype")))
+        if "name" in inp and not isinstance(inp["name"], str):
+            problems.append("input.name must be a string, got {!r}".format(inp["name"]))
         try:
             pre = Preprocess.from_dict({k: inp[k] for k in ("size", "color", "interpolation", "scale", "mean", "std")
                                         if k in inp})
             shape = inp.get("shape")
-            if isinstance(shape, list) and len(shape) == 4 and list(shape[1:]) != [pre.channels, *pre.size]:
+            if not (isinstance(shape, list) and len(shape) == 4 and all(isinstance(s, int) for s in shape)):
+                problems.append("input.shape must be a list of 4 integers [N, C, h, w], got {!r}".format(shape))
+            elif list(shape[1:]) != [pre.channels, *pre.size]:
                 problems.append("input.shape {} disagrees with color/size ({}, {})".format(shape, pre.channels,
                                                                                           pre.size))
-        except (ContractError, KeyError, TypeError) as e:
+        except (ContractError, KeyError, TypeError, ValueError) as e:
             problems.append("input: {}".format(e))
-    out = m.get("output", {})
+    out = m.get("output")
     if isinstance(out, dict):
         if out.get("kind") not in ("logits", "probabilities"):
             problems.append("output.kind must be 'logits' or 'probabilities', got {!r}".format(out.get("kind")))
         if "name" not in out:
             problems.append("output.name is missing")
+        elif not isinstance(out["name"], str):
+            problems.append("output.name must be a string, got {!r}".format(out["name"]))
     labels = m.get("labels")
-    if not (isinstance(labels, list) and labels and all(isinstance(x, str) for x in labels)):
+    if not (isinstance(labels, list) and labels and all(isinstance(x, str) and x for x in labels)):
         problems.append("labels must be a non-empty list of names in output-index order")
-    if not isinstance(m.get("lineage", []), list):
-        problems.append("lineage must be a list")
+    elif len(set(labels)) != len(labels):
+        problems.append("labels {} has duplicates".format(labels))
+    if isinstance(out, dict) and isinstance(labels, list) and isinstance(out.get("shape"), list):
+        oshape = out["shape"]
+        if len(oshape) != 2 or oshape[1] != len(labels):
+            problems.append("output.shape {} disagrees with the {} labels".format(oshape, len(labels)))
+    if "detector" in m:
+        problems += _detector_problems(m["detector"])
+    if "tta" in m:
+        problems += _tta_problems(m["tta"])
     if problems:
         raise BundleError("{}: {}".format(where, "; ".join(problems)))
 
@@ -94,35 +205,64 @@ class Bundle(object):
         inp = manifest["input"]
         self.preprocess = Preprocess.from_dict({k: inp[k] for k in ("size", "color", "interpolation", "scale",
                                                                     "mean", "std")})
+        self.detector = manifest.get("detector")  # type: Optional[Dict[str, Any]]
+        self.detector_path = (os.path.join(root, self.detector["file"]) if self.detector is not None
+                              else None)  # type: Optional[str]
+        self.tta = manifest["tta"]["mode"] if "tta" in manifest else "none"  # type: str
+
+    @property
+    def files(self) -> List[str]:
+        """Every file of the bundle (bare names): what a ship must copy."""
+        names = [self.manifest["model"]["file"]]
+        if self.detector is not None:
+            names.append(self.detector["file"])
+            if "license_file" in self.detector:
+                names.append(self.detector["license_file"])
+        return names + [MANIFEST]
 
     def __repr__(self) -> str:
         return "Bundle({!r}, name={!r})".format(self.root, self.name)
 
 
+def _check_file(root: str, entry: Dict[str, Any], what: str, verify: bool) -> List[str]:
+    path = os.path.join(root, entry["file"])
+    if not os.path.isfile(path):
+        return ["{} file {} is missing".format(what, path)]
+    if not verify:
+        return []
+    problems = []
+    size = os.path.getsize(path)
+    if size != entry["size_bytes"]:
+        problems.append("{} size is {} bytes, manifest says {}".format(what, size, entry["size_bytes"]))
+    digest = _sha256(path)
+    if digest != entry["sha256"]:
+        problems.append("{} sha256 is {}, manifest says {}".format(what, digest, entry["sha256"]))
+    return problems
+
+
 def load_bundle(root: str, verify: bool = True) -> Bundle:
-    """Read ``root/manifest.json``, validate it and (``verify``) the model file's size and sha256."""
+    """Read ``root/manifest.json``, validate it and (``verify``) every named file's size and sha256."""
     root = os.path.abspath(os.fspath(root))
     path = os.path.join(root, MANIFEST)
+    if not os.path.isdir(root):
+        raise BundleError("{}: not a folder — pass a release bundle folder (model.onnx + manifest.json)".format(root))
     if not os.path.isfile(path):
         raise BundleError("{}: no {} — is this a ferry release bundle? (expected model.onnx + manifest.json)".format(
             root, MANIFEST))
     try:
-        with open(path) as f:
-            m = json.load(f)
-    except ValueError as e:
-        raise BundleError("{}: not valid JSON ({})".format(path, e))
+        with open(path, "rb") as f:
+            m = json.loads(f.read().decode("utf-8"))
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BundleError("{}: not valid JSON ({}); re-write the bundle (nox -s release)".format(path, e))
+    except OSError as e:
+        raise BundleError("{}: cannot be read ({})".format(path, e))
     validate_manifest(m, path)
-    problems = []
-    model = os.path.join(root, m["model"]["file"])
-    if not os.path.isfile(model):
-        problems.append("model file {} is missing".format(model))
-    elif verify:
-        size = os.path.getsize(model)
-        if size != m["model"]["size_bytes"]:
-            problems.append("model size is {} bytes, manifest says {}".format(size, m["model"]["size_bytes"]))
-        digest = _sha256(model)
-        if digest != m["model"]["sha256"]:
-            problems.append("model sha256 is {}, manifest says {}".format(digest, m["model"]["sha256"]))
+    problems = _check_file(root, m["model"], "model", verify)
+    if "detector" in m:
+        problems += _check_file(root, m["detector"], "detector", verify)
+        lic = m["detector"].get("license_file")
+        if lic and not os.path.isfile(os.path.join(root, lic)):
+            problems.append("detector licence file {} is missing".format(os.path.join(root, lic)))
     if problems:
         raise BundleError("{}: {}".format(root, "; ".join(problems)))
     return Bundle(root, m)

@@ -59,15 +59,29 @@ def background(rng: np.random.RandomState, size: Tuple[int, int] = (480, 640)) -
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def rotate_face(face: np.ndarray, angle: float) -> Tuple[np.ndarray, np.ndarray]:
+    """A square gray face rotated by ``angle`` degrees (counter-clockwise on screen) about its centre, and the mask
+    of the pixels the rotated face covers inside the same square (its corners are the background's)."""
+    s = face.shape[0]
+    m = cv2.getRotationMatrix2D(((s - 1) / 2.0, (s - 1) / 2.0), float(angle), 1.0)
+    out = cv2.warpAffine(face, m, (s, s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mask = cv2.warpAffine(np.full((s, s), 255, np.uint8), m, (s, s), flags=cv2.INTER_NEAREST,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out, mask > 0
+
+
 def compose_frame(crops: Sequence[np.ndarray], rng: np.random.RandomState, size: Tuple[int, int] = (480, 640),
-                  side: Tuple[int, int] = (100, 150), tries: int = 200) -> Tuple[np.ndarray, List[Box]]:
+                  side: Tuple[int, int] = (100, 150), tries: int = 200, angles: Optional[Sequence[float]] = None
+                  ) -> Tuple[np.ndarray, List[Box]]:
     """Paste gray crops (upscaled to a side in ``side``) without overlap; returns (BGR frame, boxes in order).
 
-    Raises ValueError when the faces do not fit (too many or too large for the frame)."""
+    ``angles`` (degrees, one per crop, + = counter-clockwise on screen) rotates each face inside its square before
+    it is pasted (the square's corners keep the background); the box is the square. Raises ValueError when the
+    faces do not fit (too many or too large for the frame)."""
     frame = background(rng, size)
     h, w = size
     boxes = []  # type: List[Box]
-    for crop in crops:
+    for k, crop in enumerate(crops):
         for _ in range(tries):
             s = int(rng.randint(side[0], side[1] + 1))
             x, y = int(rng.randint(0, w - s + 1)), int(rng.randint(0, h - s + 1))
@@ -75,7 +89,12 @@ def compose_frame(crops: Sequence[np.ndarray], rng: np.random.RandomState, size:
             if all(x + s + gap <= bx or bx + bs + gap <= x or y + s + gap <= by or by + bs + gap <= y
                    for bx, by, bs, _ in boxes):
                 face = cv2.resize(crop, (s, s), interpolation=cv2.INTER_CUBIC)
-                frame[y:y + s, x:x + s] = face[:, :, None]
+                if angles is not None and angles[k]:
+                    face, mask = rotate_face(face, angles[k])
+                    region = frame[y:y + s, x:x + s]
+                    region[mask] = face[mask][:, None]
+                else:
+                    frame[y:y + s, x:x + s] = face[:, :, None]
                 boxes.append((x, y, s, s))
                 break
         else:

@@ -1,7 +1,11 @@
 """The overlay: boxes, labels, per-emotion confidence bars and an emoji per face, drawn with cv2 primitives.
 
-``Renderer.draw(frame, faces)`` returns an annotated copy (BGR uint8); it runs headless. ``VideoSink`` writes the
-annotated stream to a video file (atomically: a ``.partial`` file renamed on close), ``write_image`` one image.
+``Renderer.draw(frame, faces)`` returns an annotated copy (BGR uint8); it runs headless. Per face: the box, a tag
+(label and confidence) and a panel with the avatar (an emoji of the top emotion), the top label and one confidence
+bar per emotion; :meth:`Renderer.layout` keeps the panels off every face, tag, the HUD and each other (also with
+6-8 faces close together), shrinking them or, as a last resort, moving them to a strip beside the image.
+``VideoSink`` writes the annotated stream to a video file (atomically: a ``.partial`` file renamed on close;
+frames of another size are letterboxed), ``write_image`` one image.
 ``TkWindow`` is the live window of the paper's GUI; tkinter is imported only when a window is opened, and
 ``display_available()`` says whether one can be (an X display and tkinter present).
 
@@ -14,7 +18,7 @@ from __future__ import annotations
 import base64
 import math
 import os
-from typing import Any, Dict, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -121,100 +125,255 @@ def _blend_rect(img: np.ndarray, x0: int, y0: int, x1: int, y1: int, color: Colo
     roi[:] = (roi.astype(np.float32) * (1 - alpha) + np.array(color, np.float32) * alpha).astype(np.uint8)
 
 
+Rect = Tuple[int, int, int, int]  # (x, y, w, h)
+
+
+def _overlaps(a: Rect, b: Rect, pad: int = 0) -> bool:
+    return (a[0] < b[0] + b[2] + pad and b[0] - pad < a[0] + a[2] and
+            a[1] < b[1] + b[3] + pad and b[1] - pad < a[1] + a[3])
+
+
+def _gap(a: Rect, b: Rect) -> float:
+    """Distance between two rectangles (0 when they touch or overlap)."""
+    dx = max(0, b[0] - (a[0] + a[2]), a[0] - (b[0] + b[2]))
+    dy = max(0, b[1] - (a[1] + a[3]), a[1] - (b[1] + b[3]))
+    return math.hypot(dx, dy)
+
+
+class Layout(object):
+    """Where the panels go: ``panels[i]`` is face i's panel rect on a canvas of ``canvas`` = (h, w) (wider than the
+    frame only with the side strip), drawn at ``scale`` of the full panel size."""
+
+    def __init__(self, panels: List[Rect], scale: float, canvas: Tuple[int, int], strip: bool) -> None:
+        self.panels, self.scale, self.canvas, self.strip = panels, scale, canvas, strip
+
+    def __repr__(self) -> str:
+        return "Layout(scale={}, strip={}, canvas={}, panels={})".format(self.scale, self.strip, self.canvas,
+                                                                         self.panels)
+
+
 class Renderer:
-    """Draws the per-face overlay; ``labels`` fixes the bar order (the bundle's labels)."""
+    """Draws the per-face overlay; ``labels`` fixes the bar order (the bundle's labels).
+
+    Panel placement (:meth:`layout`) guarantees that no panel overlaps another panel, a face box, a face's tag or the
+    HUD: each panel goes right of, left of, below or above its face when that spot is free, else to the free spot
+    nearest the face (an occupancy grid of 4 px cells), at full size, else at 80 % or 65 % (bars abbreviated) —
+    a smaller size is also tried when a panel would land more than ``NEAR`` px from its face; when even that fails
+    (many faces filling the frame) the panels go into a strip to the right of the camera image,
+    numbered like their faces' tags, so nothing of the image is covered."""
+
+    CELL = 4  # px, occupancy-grid resolution of the free-spot search
+    NEAR = 24  # px; a panel farther than this from its face makes the layout try a smaller panel size
+    GAP = 6  # px between a face box and its panel (classic spots)
+    PAD = 2  # px kept free around every obstacle
 
     def __init__(self, labels: Sequence[str], panel_width: int = 150, row: int = 15, emoji: bool = True,
-                 hud: bool = True) -> None:
+                 hud: bool = True, scales: Sequence[float] = (1.0, 0.8, 0.65)) -> None:
         self.labels = tuple(labels)
         self.panel_width = panel_width
         self.row = row
         self.emoji = emoji
         self.hud = hud
+        self.scales = tuple(scales)
+        self.last_layout = None  # type: Optional[Layout]
+        self.last_obstacles = []  # type: List[Rect]
 
-    def panel_size(self) -> Tuple[int, int]:
-        header = 46 if self.emoji else 4
-        return self.panel_width, header + self.row * len(self.labels) + 6
+    # ------------------------------------------------------------------ geometry
+    def panel_size(self, scale: float = 1.0) -> Tuple[int, int]:
+        header = int(round((46 if self.emoji else 4) * scale))
+        return (int(round(self.panel_width * scale)),
+                header + int(round(self.row * scale)) * len(self.labels) + int(round(6 * scale)))
 
-    def _place(self, shape: Tuple[int, ...], box: Sequence[int], avoid: Sequence[Sequence[int]]) -> Tuple[int, int]:
-        """Top-left of the panel: right, left, below or above the box, whichever covers least of ``avoid``."""
-        H, W = shape[:2]
+    @staticmethod
+    def tag_text(face: Any, number: Optional[int] = None) -> str:
+        tid = getattr(face, "track_id", None)
+        tag = "{} {:.0f}%".format(face.label, 100 * float(face.scores.get(face.label, 0.0)))
+        if tid is not None:
+            tag = "#{} {}".format(tid, tag)
+        elif number is not None:
+            tag = "#{} {}".format(number, tag)
+        return tag
+
+    @staticmethod
+    def tag_font(box: Sequence[int], text: str) -> float:
+        """Font scale of a face's tag: 0.5, smaller (down to 0.35) when the text is wider than the box."""
+        (tw, _), _ = cv2.getTextSize(text, _FONT, 0.5, 1)
+        w = int(box[2])
+        return 0.5 if tw + 6 <= w else max(0.35, 0.5 * (w - 6) / float(tw))
+
+    @classmethod
+    def tag_rect(cls, box: Sequence[int], text: str, shape: Tuple[int, ...]) -> Rect:
+        """The filled tag rectangle drawn with a face: above its box, or below it when there is no room above."""
         x, y, w, h = (int(v) for v in box)
-        pw, ph = self.panel_size()
-        cands = [(x + w + 6, y), (x - 6 - pw, y), (x, y + h + 6), (x, y - 6 - ph)]
-        best, best_cost = None, None
-        for order, (px, py) in enumerate(cands):
-            cost = 0.0
-            if px < 0 or py < 0 or px + pw > W or py + ph > H:
-                cost += 1e6  # leaves the frame: clamp only if nothing else fits
-                px, py = max(0, min(W - pw, px)), max(0, min(H - ph, py))
-            for ax, ay, aw, ah in list(avoid) + [(x, y - 24, w, h + 24)]:  # own box and its tag
-                ix = max(0, min(px + pw, ax + aw) - max(px, ax))
-                iy = max(0, min(py + ph, ay + ah) - max(py, ay))
-                cost += ix * iy
-            cost += order  # stable preference: right, left, below, above
-            if best_cost is None or cost < best_cost:
-                best, best_cost = (px, py), cost
-        return best  # type: ignore[return-value]
+        (tw, tht), _ = cv2.getTextSize(text, _FONT, cls.tag_font(box, text), 1)
+        ty = y - 6 if y - tht - 10 >= 0 else y + h + tht + 6
+        return (x, ty - tht - 4, tw + 6, tht + 8)
 
-    def _panel(self, img: np.ndarray, face: Any, origin: Tuple[int, int]) -> None:
+    def hud_rect(self, shape: Tuple[int, ...], text: str) -> Rect:
+        (tw, tht), _ = cv2.getTextSize(text, _FONT, 0.5, 1)
+        H = shape[0]
+        return (0, H - tht - 12, tw + 12, tht + 12)
+
+    def _classic(self, box: Rect, pw: int, ph: int) -> List[Tuple[int, int]]:
+        x, y, w, h = box
+        g = self.GAP
+        return [(x + w + g, y), (x - g - pw, y), (x, y + h + g), (x, y - g - ph),
+                (x + w + g, y + h - ph), (x - g - pw, y + h - ph), (x + w - pw, y + h + g), (x + w - pw, y - g - ph)]
+
+    def _grid_spot(self, occ: np.ndarray, box: Rect, pw: int, ph: int) -> Optional[Tuple[int, int]]:
+        """The free grid position nearest ``box`` for a pw x ph panel, or None."""
+        c = self.CELL
+        cw, ch = -(-pw // c), -(-ph // c)
+        gh, gw = occ.shape
+        if cw > gw or ch > gh:
+            return None
+        s = cv2.integral(occ.astype(np.uint8))  # (gh + 1, gw + 1)
+        win = s[ch:, cw:] - s[:-ch, cw:] - s[ch:, :-cw] + s[:-ch, :-cw]  # (gh - ch + 1, gw - cw + 1)
+        ys, xs = np.nonzero(win == 0)
+        if len(xs) == 0:
+            return None
+        px, py = xs * c, ys * c
+        bx, by, bw, bh = box
+        dx = np.maximum(0, np.maximum(bx - (px + pw), px - (bx + bw)))
+        dy = np.maximum(0, np.maximum(by - (py + ph), py - (by + bh)))
+        cost = np.hypot(dx, dy) + 1e-3 * (np.abs(px - (bx + bw)) + np.abs(py - by))
+        k = int(np.argmin(cost))
+        return int(px[k]), int(py[k])
+
+    def layout(self, shape: Tuple[int, ...], boxes: Sequence[Sequence[int]], obstacles: Sequence[Rect] = ()
+               ) -> Layout:
+        """Panel rects for faces at ``boxes`` on a frame of ``shape``, clear of every box, of ``obstacles`` (tags,
+        HUD) and of each other (see the class doc)."""
+        H, W = shape[:2]
+        boxes = [tuple(int(v) for v in b) for b in boxes]  # type: List[Rect]
+        blocked = list(boxes) + [tuple(int(v) for v in o) for o in obstacles]  # type: List[Rect]
+        c = self.CELL
+        fits = []  # (largest panel-to-face gap, scale index, layout) of every scale at which all panels fit
+        for si, scale in enumerate(self.scales):
+            pw, ph = self.panel_size(scale)
+            occ = np.zeros((H // c, W // c), bool)
+
+            def mark(r: Rect) -> None:
+                x0, y0 = max(0, (r[0] - self.PAD) // c), max(0, (r[1] - self.PAD) // c)
+                x1, y1 = -(-(r[0] + r[2] + self.PAD) // c), -(-(r[1] + r[3] + self.PAD) // c)
+                occ[y0:max(y0, y1), x0:max(x0, x1)] = True
+
+            for r in blocked:
+                mark(r)
+            taken = []  # type: List[Rect]
+            for box in boxes:
+                spot = None
+                for px, py in self._classic(box, pw, ph):
+                    r = (px, py, pw, ph)
+                    if (px >= 0 and py >= 0 and px + pw <= W and py + ph <= H and
+                            not any(_overlaps(r, o, self.PAD) for o in blocked + taken)):
+                        spot = r
+                        break
+                if spot is None:
+                    xy = self._grid_spot(occ, box, pw, ph)
+                    if xy is None:
+                        break
+                    spot = (xy[0], xy[1], pw, ph)
+                taken.append(spot)
+                mark(spot)
+            else:
+                far = max([_gap(r, b) for r, b in zip(taken, boxes)] or [0.0])
+                if far <= self.NEAR:
+                    return Layout(taken, scale, (H, W), False)
+                fits.append((far, si, Layout(taken, scale, (H, W), False)))
+        if fits:  # no scale keeps every panel beside its face: the one whose farthest panel is nearest
+            return min(fits, key=lambda t: (t[0], t[1]))[2]
+        # the side strip: columns of the smallest panels right of the image
+        scale = self.scales[-1]
+        pw, ph = self.panel_size(scale)
+        per_col = max(1, (H - self.GAP) // (ph + self.GAP))
+        panels = []
+        for i in range(len(boxes)):
+            col, k = divmod(i, per_col)
+            panels.append((W + self.GAP + col * (pw + self.GAP), self.GAP + k * (ph + self.GAP), pw, ph))
+        cols = -(-len(boxes) // per_col) if boxes else 0
+        return Layout(panels, scale, (max(H, ph + 2 * self.GAP), W + cols * (pw + self.GAP) + self.GAP), True)
+
+    # ------------------------------------------------------------------ drawing
+    def _panel(self, img: np.ndarray, face: Any, rect: Rect, scale: float, number: Optional[int] = None) -> None:
         scores = face.scores  # type: Dict[str, float]
-        pw, ph = self.panel_size()
-        header = ph - self.row * len(self.labels) - 6
-        px, py = origin
+        px, py, pw, ph = rect
+        s = scale
+        row = int(round(self.row * s))
+        header = ph - row * len(self.labels) - int(round(6 * s))
+        compact = s < 0.9
         _blend_rect(img, px, py, px + pw, py + ph, (25, 25, 25), 0.62)
+        if number is not None:
+            cv2.rectangle(img, (px, py), (px + pw - 1, py + ph - 1), COLORS.get(face.label, _DEFAULT), 1)
         if self.emoji:
-            draw_emoji(img, (px + 24, py + 23), 19, face.label)
-            tag = face.label
-            cv2.putText(img, tag, (px + 50, py + 22), _FONT, 0.5, (255, 255, 255), 1, _AA)
+            draw_emoji(img, _pt(px + 24 * s, py + 23 * s), int(round(19 * s)), face.label)
+            tag = face.label if number is None else "#{} {}".format(number, face.label)
+            cv2.putText(img, tag, _pt(px + 50 * s, py + 22 * s), _FONT, max(0.34, 0.5 * s), (255, 255, 255), 1, _AA)
             p = scores.get(face.label, 0.0)
-            cv2.putText(img, "{:.0f}%".format(100 * p), (px + 50, py + 39), _FONT, 0.42, (220, 220, 220), 1, _AA)
-        bx0, bx1 = px + 62, px + pw - 36
+            cv2.putText(img, "{:.0f}%".format(100 * p), _pt(px + 50 * s, py + 39 * s), _FONT, max(0.3, 0.42 * s),
+                        (220, 220, 220), 1, _AA)
+        name_w = 62 if not compact else 30
+        bx0, bx1 = px + int(round(name_w * s)), px + pw - int(round(36 * s))
+        font = 0.36 if not compact else 0.3
         for i, name in enumerate(self.labels):
-            ry = py + header + i * self.row
+            ry = py + header + i * row
             p = float(scores.get(name, 0.0))
             color = COLORS.get(name, _DEFAULT)
-            cv2.putText(img, name[:8], (px + 5, ry + 11), _FONT, 0.36, (235, 235, 235), 1, _AA)
-            cv2.rectangle(img, (bx0, ry + 3), (bx1, ry + self.row - 3), (70, 70, 70), -1)
+            text_y = ry + int(round(row * 0.73))
+            cv2.putText(img, name[:8] if not compact else name[:3], (px + max(2, int(round(5 * s))), text_y), _FONT,
+                        font, (235, 235, 235), 1, _AA)
+            inset = max(1, int(round(3 * s)))
+            cv2.rectangle(img, (bx0, ry + inset), (bx1, ry + row - inset), (70, 70, 70), -1)
             fill = bx0 + int(round((bx1 - bx0) * min(1.0, max(0.0, p))))
             if fill > bx0:
-                cv2.rectangle(img, (bx0, ry + 3), (fill, ry + self.row - 3), color, -1)
-            cv2.putText(img, "{:3.0f}".format(100 * p), (bx1 + 3, ry + 11), _FONT, 0.36, (235, 235, 235), 1, _AA)
+                cv2.rectangle(img, (bx0, ry + inset), (fill, ry + row - inset), color, -1)
+            cv2.putText(img, "{:3.0f}".format(100 * p), (bx1 + max(1, int(round(3 * s))), text_y), _FONT, font,
+                        (235, 235, 235), 1, _AA)
+
+    def _hud_text(self, n: int, fps: Optional[float], total_ms: Optional[float]) -> str:
+        parts = ["faces {}".format(n)]
+        if fps is not None:
+            parts.append("{:.0f} FPS".format(fps))
+        if total_ms is not None:
+            parts.append("{:.1f} ms".format(total_ms))
+        return "  ".join(parts)
 
     def draw(self, frame: np.ndarray, faces: Sequence[Any], fps: Optional[float] = None,
              total_ms: Optional[float] = None) -> np.ndarray:
+        """An annotated copy of ``frame`` (BGR uint8): the frame's size, or wider by the side strip when the panels
+        do not fit beside the faces."""
         img = frame.copy() if frame.ndim == 3 else cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-        for face in faces:
-            x, y, w, h = (int(v) for v in face.box)
+        boxes = [tuple(int(v) for v in f.box) for f in faces]
+        obstacles = []  # type: List[Rect]
+        hud = self._hud_text(len(faces), fps, total_ms) if self.hud else None
+        if hud is not None:
+            obstacles.append(self.hud_rect(img.shape, hud))
+        # with several faces, tags and panels carry the same number (the track id when tracking)
+        numbers = [getattr(f, "track_id", None) if getattr(f, "track_id", None) is not None else
+                   (i + 1 if len(faces) > 1 else None) for i, f in enumerate(faces)]
+        tags = [self.tag_text(f, n) for f, n in zip(faces, numbers)]
+        obstacles += [self.tag_rect(b, t, img.shape) for b, t in zip(boxes, tags)]
+        lay = self.layout(img.shape, boxes, obstacles)
+        self.last_layout, self.last_obstacles = lay, obstacles  # what this frame's panels avoided (for the tests)
+        if lay.strip:  # panels beside the image
+            numbers = [n if n is not None else i + 1 for i, n in enumerate(numbers)]
+            tags = [self.tag_text(f, n) for f, n in zip(faces, numbers)]
+            canvas = np.full((lay.canvas[0], lay.canvas[1], 3), 32, np.uint8)
+            canvas[:img.shape[0], :img.shape[1]] = img
+            img = canvas
+        for face, box, tag in zip(faces, boxes, tags):
+            x, y, w, h = box
             color = COLORS.get(face.label, _DEFAULT)
             cv2.rectangle(img, (x, y), (x + w, y + h), color, 2, _AA)
-            tid = getattr(face, "track_id", None)
-            tag = "{} {:.0f}%".format(face.label, 100 * float(face.scores.get(face.label, 0.0)))
-            if tid is not None:
-                tag = "#{} {}".format(tid, tag)
-            (tw, tht), _ = cv2.getTextSize(tag, _FONT, 0.5, 1)
-            ty = y - 6 if y - tht - 10 >= 0 else y + h + tht + 6
-            cv2.rectangle(img, (x, ty - tht - 4), (x + tw + 6, ty + 4), color, -1)
-            cv2.putText(img, tag, (x + 3, ty), _FONT, 0.5, _INK, 1, _AA)
-        # panels avoid every face (with its tag above it) and the panels already placed
-        tagged = [(int(f.box[0]), int(f.box[1]) - 24, int(f.box[2]), int(f.box[3]) + 24) for f in faces]
-        taken = list(tagged)
-        for i, face in enumerate(faces):
-            px, py = self._place(img.shape, face.box, [b for j, b in enumerate(taken) if j != i])
-            pw, ph = self.panel_size()
-            taken.append((px, py, pw, ph))
-            self._panel(img, face, (px, py))
-        if self.hud:
-            parts = ["faces {}".format(len(faces))]
-            if fps is not None:
-                parts.append("{:.0f} FPS".format(fps))
-            if total_ms is not None:
-                parts.append("{:.1f} ms".format(total_ms))
-            text = "  ".join(parts)
-            (tw, tht), _ = cv2.getTextSize(text, _FONT, 0.5, 1)
-            H = img.shape[0]
-            _blend_rect(img, 0, H - tht - 12, tw + 12, H, (0, 0, 0), 0.55)  # bottom left: clear of face tags
-            cv2.putText(img, text, (6, H - 6), _FONT, 0.5, (255, 255, 255), 1, _AA)
+            tx, ty, tw, th = self.tag_rect(box, tag, frame.shape)
+            cv2.rectangle(img, (tx, ty), (tx + tw, ty + th), color, -1)
+            cv2.putText(img, tag, (tx + 3, ty + th - 4), _FONT, self.tag_font(box, tag), _INK, 1, _AA)
+        for face, rect, n in zip(faces, lay.panels, numbers):
+            self._panel(img, face, rect, lay.scale, n)
+        if hud is not None:
+            hx, hy, hw, hh = self.hud_rect(frame.shape, hud)
+            _blend_rect(img, hx, hy, hx + hw, hy + hh, (0, 0, 0), 0.55)  # bottom left: clear of face tags
+            cv2.putText(img, hud, (6, hy + hh - 6), _FONT, 0.5, (255, 255, 255), 1, _AA)
         return img
 
 
@@ -229,6 +388,17 @@ def write_image(path: str, img: np.ndarray) -> None:
     with open(tmp, "wb") as f:
         f.write(buf.tobytes())
     os.replace(tmp, path)
+
+
+def letterbox(img: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
+    """``img`` scaled to fit (w, h) = ``size`` with its aspect ratio kept, centred on black."""
+    w, h = size
+    f = min(w / float(img.shape[1]), h / float(img.shape[0]))
+    nw, nh = max(1, int(round(img.shape[1] * f))), max(1, int(round(img.shape[0] * f)))
+    out = np.zeros((h, w, 3), np.uint8)
+    x0, y0 = (w - nw) // 2, (h - nh) // 2
+    out[y0:y0 + nh, x0:x0 + nw] = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+    return out
 
 
 class VideoSink:
@@ -254,7 +424,7 @@ class VideoSink:
                 raise OverlayError("cv2.VideoWriter cannot open {}; try an .avi path".format(self._tmp))
             self._size = (w, h)
         if (img.shape[1], img.shape[0]) != self._size:
-            img = cv2.resize(img, self._size)
+            img = letterbox(img, self._size)
         self._writer.write(img)
         self.frames += 1
 
@@ -313,6 +483,18 @@ class TkWindow:
         except self._tk.TclError:
             self.closed = True
         return not self.closed
+
+    def wait(self, poll_s: float = 0.05) -> None:
+        """Keep the window up until it is closed (window button, Esc or q): for a single --image."""
+        import time
+
+        while not self.closed:
+            try:
+                self.root.update()
+            except self._tk.TclError:
+                self.closed = True
+                break
+            time.sleep(poll_s)
 
     def close(self) -> None:
         if not self.closed:

@@ -1,8 +1,10 @@
-"""One frame through the runtime: detect -> crop -> preprocess -> classify (one batch) -> track/smooth -> render.
+"""One frame through the runtime: detect -> crop (aligned) -> preprocess -> classify (one batch) -> track -> render.
 
 ``Pipeline.process(frame)`` returns a :class:`FrameResult` with the faces, the annotated frame and per-stage
-timings in milliseconds (``detect``, ``preprocess`` (crop + the manifest's preprocessing), ``classify``, ``render``
-and ``total`` = the whole call, tracking included). Frames are checked first: ``check_frame`` raises
+timings in milliseconds (``detect``, ``preprocess`` (crop, alignment, resize to the manifest's size), ``classify``
+(TTA views, normalisation, one ONNX batch, merge, softmax), ``render`` and ``total`` = the whole call, tracking
+included). The detector comes from the bundle (:func:`detect_config`: the manifest's ``detector`` block, else the
+vendored YuNet; ``detector="haar"`` for the paper's cascade). Frames are checked first: ``check_frame`` raises
 :class:`BadFrame` with the reason for an empty, undecodable, oddly shaped or wrongly typed frame, so a caller can
 log a warning and skip it.
 """
@@ -17,13 +19,31 @@ import numpy as np
 
 from ferry_robot.classifier import Classifier
 from ferry_robot.crop import CropPolicy
-from ferry_robot.detect import DetectConfig, FaceDetector, to_gray
+from ferry_robot.detect import DetectConfig, Detection, FaceDetector, make_detector, to_gray
 from ferry_robot.overlay import Renderer
 from ferry_robot.preprocess import Preprocess
 from ferry_robot.track import TrackConfig, Tracker
 
 Box = Tuple[int, int, int, int]
 MIN_SIDE, MAX_SIDE = 32, 8192  # frame sides outside this range are rejected
+
+
+def detect_config(bundle: Any, detector: str = "yunet", **overrides: Any) -> DetectConfig:
+    """The detector settings for ``bundle``: YuNet as its manifest names it (file, sha256, input width, thresholds),
+    or the vendored YuNet when the manifest has no ``detector`` block; ``detector="haar"`` for the cascade.
+    ``overrides`` are DetectConfig fields (``every``, ``max_faces``, ...)."""
+    base = {"detector": detector}  # type: Dict[str, Any]
+    block = getattr(bundle, "detector", None)
+    if detector == "yunet" and block is not None:
+        base.update(yunet_model=bundle.detector_path, yunet_sha256=block["sha256"],
+                    detect_width=int(block["input_width"]), score_threshold=float(block["score_threshold"]),
+                    nms_threshold=float(block["nms_threshold"]))
+        if "top_k" in block:
+            base["top_k"] = int(block["top_k"])
+        if "min_size" in block:
+            base["min_size"] = int(block["min_size"])
+    base.update(overrides)
+    return DetectConfig(**base)
 
 
 class BadFrame(ValueError):
@@ -59,6 +79,7 @@ class Face:
     scores: Dict[str, float]
     track_id: Optional[int] = None
     raw: Optional[np.ndarray] = field(default=None, repr=False)  # this frame's unsmoothed probabilities
+    landmarks: Optional[Tuple[Tuple[float, float], ...]] = field(default=None, repr=False)  # YuNet's 5 points
 
     def to_json(self) -> Dict[str, Any]:
         return {"box": [int(v) for v in self.box], "label": self.label,
@@ -85,7 +106,7 @@ class Pipeline:
         self.classifier = classifier
         self.clock = clock  # stage timer (the benchmark passes time.thread_time for CPU time)
         self.preprocess = preprocess
-        self.detector = detector or FaceDetector()
+        self.detector = detector or make_detector()
         self.crop = crop or CropPolicy()
         self.tracker = tracker  # None: no tracking/smoothing
         self.renderer = renderer if renderer is not None else Renderer(classifier.labels)
@@ -97,10 +118,21 @@ class Pipeline:
     @classmethod
     def from_bundle(cls, bundle: Any, threads: int = 2, detect: Optional[DetectConfig] = None,
                     crop: Optional[CropPolicy] = None, track: Optional[TrackConfig] = None,
-                    smooth: bool = True, clock: Callable[[], float] = time.perf_counter) -> "Pipeline":
-        clf = Classifier.from_bundle(bundle, threads=threads)
-        return cls(clf, bundle.preprocess, FaceDetector(detect), crop or CropPolicy(),
+                    smooth: bool = True, clock: Callable[[], float] = time.perf_counter,
+                    tta: Optional[str] = None) -> "Pipeline":
+        """``detect`` None: :func:`detect_config` (the bundle's YuNet); ``tta`` None: the bundle's TTA."""
+        clf = Classifier.from_bundle(bundle, threads=threads, tta=tta)
+        return cls(clf, bundle.preprocess, make_detector(detect or detect_config(bundle)), crop or CropPolicy(),
                    Tracker(track) if smooth else None, clock=clock)
+
+    def warmup(self, shape: Tuple[int, ...] = (480, 640, 3)) -> None:
+        """One unrecorded pass through the detector, the classifier and the renderer (each allocates on its first
+        call), so the first real frame's timings are representative; no tracking state changes."""
+        frame = np.full(shape, 128, np.uint8)
+        self.detector.faces(frame)
+        h, w = self.preprocess.size
+        self.classifier.classify(np.full((1, h, w), 128, np.uint8))
+        self.renderer.draw(frame, [])
 
     def reset(self) -> None:
         """Forget tracks and detector state (a new stream)."""
@@ -109,29 +141,37 @@ class Pipeline:
             self.tracker.reset()
         self._last, self.fps = None, None
 
+    def _pixels(self, crops: List[np.ndarray]) -> np.ndarray:
+        h, w = self.preprocess.size
+        if not crops:
+            return np.zeros((0, h, w), np.uint8)
+        return np.stack([self.preprocess.resize(c) for c in crops])
+
     def classify_crops(self, crops: List[np.ndarray]) -> np.ndarray:
-        """Gray crops -> probabilities (N, K), through the manifest's preprocessing (no tracking)."""
-        return self.classifier(self.preprocess(crops))
+        """Gray crops -> probabilities (N, K), through the manifest's preprocessing and TTA (no tracking)."""
+        return self.classifier.classify(self._pixels(crops))
 
     def process(self, frame: Any, index: Optional[int] = None, render: bool = True) -> FrameResult:
         t0 = self.clock()
         frame = check_frame(frame)
-        gray = to_gray(frame)
-        boxes = self.detector(gray)
+        dets = self.detector(frame)  # type: List[Detection]
+        boxes = [d.box for d in dets]
         t1 = self.clock()
-        crops = [self.crop.crop(gray, b) for b in boxes]
-        batch = self.preprocess(crops)
+        gray = to_gray(frame)
+        pixels = self._pixels([self.crop.crop(gray, d.box, d.landmarks) for d in dets])
         t2 = self.clock()
-        probs = self.classifier(batch)
+        probs = self.classifier.classify(pixels)
         t3 = self.clock()
         faces = []
         if self.tracker is not None:
             tracks = self.tracker.update(boxes, probs)
-            for t, p in zip(tracks, probs):
-                faces.append(Face(t.box, self.labels[t.label], dict(zip(self.labels, t.probs.tolist())), t.id, p))
+            for t, p, d in zip(tracks, probs, dets):
+                faces.append(Face(t.box, self.labels[t.label], dict(zip(self.labels, t.probs.tolist())), t.id, p,
+                                  d.landmarks))
         else:
-            for b, p in zip(boxes, probs):
-                faces.append(Face(b, self.labels[int(np.argmax(p))], dict(zip(self.labels, p.tolist())), None, p))
+            for d, p in zip(dets, probs):
+                faces.append(Face(d.box, self.labels[int(np.argmax(p))], dict(zip(self.labels, p.tolist())), None,
+                                  p, d.landmarks))
         t4 = self.clock()
         if self._last is not None:
             dt = t0 - self._last

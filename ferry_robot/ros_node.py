@@ -6,6 +6,9 @@ Run (ROS Noetic / Debian's rospy)::
 
 Topics (all names are private parameters, defaults shown):
 
+- detector: ``~detector`` = ``yunet`` (the bundle's, else the vendored file; ``haar``: the paper's cascade),
+  ``~detect_width`` = -1 (the bundle's), ``~align`` = false (rotate faces upright from YuNet's eye landmarks; see
+  docs/bench/robot.md)
 - subscribes ``~image_topic`` = ``/xtion/rgb/image_raw`` (sensor_msgs/Image: rgb8, bgr8, mono8, ...)
 - subscribes ``~joint_states_topic`` = ``/joint_states`` (sensor_msgs/JointState; the head's current position,
   optional: without it the node integrates its own commands)
@@ -67,7 +70,10 @@ class NodeConfig:
     torso_topic: str = "/torso_controller/safe_command"
     joint_states_topic: str = "/joint_states"
     threads: int = 2  # ONNX Runtime intra-op threads
-    detect_every: int = 3  # Haar every k frames, template tracking between
+    detect_every: int = 3  # detect every k frames, template tracking between
+    detector: str = "yunet"  # "yunet" (the bundle's / the vendored file) | "haar" (the paper's cascade)
+    detect_width: int = -1  # px frames are downscaled to before detecting (-1: the bundle's / detector's default)
+    align: bool = False  # rotate faces upright from YuNet's eye landmarks before classifying
     queue_size: int = 1  # frames waiting for the worker (older ones are dropped)
     max_age: float = 0.5  # s; frames older than this when the worker gets to them are dropped
     master_check: float = 1.0  # s between master liveness checks
@@ -477,23 +483,28 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     from ferry_robot.bundle import BundleError, load_bundle
     from ferry_robot.cli import UsageError, default_bundle
-    from ferry_robot.detect import DetectConfig
-    from ferry_robot.pipeline import Pipeline
+    from ferry_robot.crop import CropPolicy
+    from ferry_robot.pipeline import Pipeline, detect_config
 
     try:
         cfg = NodeConfig.from_params(rospy.get_param)
         head, torso = HeadTracker(HeadConfig.from_params(rospy.get_param)), TorsoResponder(
             TorsoConfig.from_params(rospy.get_param))
         bundle = load_bundle(args.model or cfg.model or default_bundle())
-    except (ValueError, BundleError, UsageError) as e:
+        overrides = {"every": cfg.detect_every}  # type: Dict[str, Any]
+        if cfg.detect_width >= 0:
+            overrides["detect_width"] = cfg.detect_width
+        pipeline = Pipeline.from_bundle(bundle, threads=cfg.threads, crop=CropPolicy(align=cfg.align),
+                                        detect=detect_config(bundle, cfg.detector, **overrides))
+    except (ValueError, BundleError, UsageError) as e:  # ClassifierError, DetectorError are ValueErrors too
         rospy.logfatal("ferry: {}".format(e))
         rospy.signal_shutdown("bad configuration")
         return 2
-    pipeline = Pipeline.from_bundle(bundle, threads=cfg.threads, detect=DetectConfig(every=cfg.detect_every))
     node = EmotionNode(cfg, pipeline, head, torso)
     node.start()
-    rospy.loginfo("ferry: {} on {} -> {}, {}, {}, {}".format(bundle.name, cfg.image_topic, cfg.annotated_topic,
-                                                             cfg.results_topic, cfg.head_topic, cfg.torso_topic))
+    rospy.loginfo("ferry: {} ({} detector, align {}) on {} -> {}, {}, {}, {}".format(
+        bundle.name, pipeline.detector.name, "on" if cfg.align else "off", cfg.image_topic, cfg.annotated_topic,
+        cfg.results_topic, cfg.head_topic, cfg.torso_topic))
     state = "ok"
     while not stop.wait(cfg.master_check) and not rospy.is_shutdown():
         try:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ferry.io import sha256_file, write_json_atomic
+from ferry_robot import LABELS
 
 FORMAT = "ferry.artifact/1"
 RECORD_SUFFIX = ".artifact.json"
@@ -49,6 +50,7 @@ class Artifact:
     metrics: dict[str, Any] = field(default_factory=dict)
     versions: dict[str, str] = field(default_factory=library_versions)
     lineage: list[dict[str, str]] = field(default_factory=list)
+    labels: list[str] = field(default_factory=lambda: list(LABELS))  # class names in output order
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
     format: str = FORMAT
 
@@ -64,8 +66,10 @@ class Artifact:
         preprocessing: dict[str, Any],
         parent: "Artifact | None" = None,
         metrics: dict[str, Any] | None = None,
+        labels: list[str] | None = None,
     ) -> "Artifact":
-        """Record for a file that exists now; hashes it and extends the parent's lineage."""
+        """Record for a file that exists now; hashes it and extends the parent's lineage. ``labels`` default to
+        the parent's (a stage that does not change the head keeps its classes), else FER2013's canonical order."""
         path = Path(path).resolve()
         lineage = []
         if parent is not None:
@@ -80,6 +84,7 @@ class Artifact:
             preprocessing=dict(preprocessing),
             metrics=dict(metrics or {}),
             lineage=lineage,
+            labels=list(labels if labels is not None else (parent.labels if parent is not None else LABELS)),
         )
         art._check()
         return art
@@ -120,7 +125,7 @@ class Artifact:
         if not isinstance(d, dict):
             raise ArtifactError(f"{rec}: a record must be a JSON object")
         fields = {f for f in cls.__dataclass_fields__}
-        required = fields - {"metrics", "versions", "lineage", "created"}
+        required = fields - {"metrics", "versions", "lineage", "created", "labels"}  # labels: records before v0.2
         missing = sorted(required - set(d))
         unknown = sorted(set(d) - fields)
         if missing:
@@ -154,6 +159,9 @@ class Artifact:
         for key in ("config", "preprocessing", "metrics", "versions"):
             if not isinstance(getattr(self, key), dict):
                 problems.append(f"{key} must be an object")
+        if not (isinstance(self.labels, list) and self.labels and all(isinstance(x, str) and x for x in self.labels)
+                and len(set(self.labels)) == len(self.labels)):
+            problems.append(f"labels must be a non-empty list of distinct class names, got {self.labels!r}")
         if verify:
             if not self.path.exists():
                 problems.append(f"artifact file {self.path} is missing")

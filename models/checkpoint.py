@@ -3,6 +3,10 @@
 A card says how to rebuild the model (``arch``, ``model_kwargs``, ``num_classes``, ``in_chans``), its preprocessing
 contract and whatever the stage adds (epoch, best metric, training config). ``.pth``/``.pt`` files from elsewhere
 are read only through ``torch.load(weights_only=True)``, which refuses pickled code.
+
+A pruned network's card also holds its Torch-Pruning *pruning history* (``card["pruning"]``: root module, in/out,
+channel indices, as JSON); :func:`load_model` rebuilds the registry architecture and replays that history on it
+before loading the weights, so every checkpoint, pruned or not, loads the same way (``optimize.prune`` writes it).
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from ferry.io import atomic_path
 from models import registry
 
 CARD_KEY = "ferry_card"
+PRUNING_KEY = "pruning"  # card key holding the replayable pruning record
+PRUNING_FORMAT = "ferry.pruning/1"
 
 
 class CheckpointError(ValueError):
@@ -76,16 +82,50 @@ def build_from_card(card: dict[str, Any]) -> nn.Module:
     return registry.build(card["arch"], num_classes=card["num_classes"], in_chans=card["in_chans"], **kwargs)
 
 
-def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
-    """Rebuild the model described by a ferry checkpoint and load its weights (eval mode)."""
-    card = read_card(path)
-    if "pruning" in card:  # a pruned net: rebuilt by replaying its recorded pruning on the registry model
-        from optimize.prune import load_pruned
+def layer_widths(model: nn.Module) -> dict[str, int]:
+    """Output width of every conv/linear layer, by module name (what a pruning record holds and replay checks)."""
+    return {n: (m.out_channels if isinstance(m, nn.Conv2d) else m.out_features)
+            for n, m in model.named_modules() if isinstance(m, (nn.Conv2d, nn.Linear))}
 
-        return load_pruned(path)
+
+def history_json(history: list) -> list[list]:
+    """A Torch-Pruning history ``[(module name, is_out, indices), ...]`` as plain JSON lists."""
+    return [[str(n), bool(out), [int(i) for i in idx]] for n, out, idx in history]
+
+
+def replay_pruning(model: nn.Module, record: dict[str, Any], where: str) -> nn.Module:
+    """Apply a card's pruning ``record`` to the unpruned ``model`` in place; the widths must come out as recorded."""
+    import torch_pruning as tp
+
+    if record.get("format") != PRUNING_FORMAT:
+        raise CheckpointError(f"{where}: pruning record format {record.get('format')!r}, expected "
+                              f"{PRUNING_FORMAT!r}")
+    example = torch.zeros(record["example_input_shape"])
+    model.eval()
+    dg = tp.DependencyGraph().build_dependency(model, example_inputs=example)
+    dg.load_pruning_history([list(h) for h in record["history"]])
+    got = layer_widths(model)
+    bad = [f"{k}: replayed {got.get(k)} != recorded {v}" for k, v in record["widths"].items() if got.get(k) != v]
+    if bad:
+        raise CheckpointError(f"{where}: replaying the pruning history gave other widths ({len(bad)} layers): "
+                              + "; ".join(bad[:8]) + " — was the architecture or Torch-Pruning version changed?")
+    return model
+
+
+def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
+    """Rebuild the model described by a ferry checkpoint (replaying its pruning history, if the card has one) and
+    load its weights strictly. Returns (model in eval mode, card)."""
+    card = read_card(path)
     model = build_from_card(card)
-    missing, unexpected = model.load_state_dict(load_state(path), strict=False)
+    what = card["arch"]
+    if PRUNING_KEY in card:
+        replay_pruning(model, card[PRUNING_KEY], str(path))
+        what = f"the replayed pruned {card['arch']}"
+    try:
+        missing, unexpected = model.load_state_dict(load_state(path), strict=False)
+    except RuntimeError as e:  # a tensor of another shape
+        raise CheckpointError(f"{path}: weights do not fit {what}: {e}") from e
     if missing or unexpected:
-        raise CheckpointError(f"{path}: weights do not fit {card['arch']}: missing {missing[:5]}, "
+        raise CheckpointError(f"{path}: weights do not fit {what}: missing {missing[:5]}, "
                               f"unexpected {unexpected[:5]}")
     return model.eval(), card

@@ -1,171 +1,31 @@
 """Distillation stage: Hinton knowledge distillation from one teacher (or an ensemble) into a small student.
 
-Teacher logits are cached per augmentation, FKD-style: for each cached epoch the cache stores the augmentation
-parameter rows of every training image and the teacher's logits on exactly those augmented faces. A student
-epoch then costs what a plain student epoch costs; the teacher runs once per cached epoch, and the cache is
-reused by later students and by pruning recovery. A cache built for another teacher, data set, augmentation or
-seed is refused.
+The KD loss and the FKD-style cache of teacher logits per augmentation live in ``optimize/kd.py`` (pruning
+recovery uses them too): the teacher runs once per cached epoch, a student epoch costs what a plain student epoch
+costs, and a cache built for another teacher, data set, augmentation, seed or teacher TTA is refused.
 
 ``python -m optimize.distill --config recipes/....toml --teacher T.safetensors --out artifacts/student``
 """
 
 from __future__ import annotations
 
-import argparse
-import hashlib
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import torch
-import torch.nn.functional as F
-from safetensors import safe_open
-from safetensors.torch import save_file
-from tqdm import tqdm
 
-from ferry.io import atomic_path, write_json_atomic
-from ferry.splits import DataConfig, Prepared, prepare, resize_all
-from ferry_robot.preprocess import Preprocess
+from ferry import config as cfgio
+from ferry.hostinfo import hardware
+from ferry.splits import DataConfig, Prepared, prepare
 from models import checkpoint
 from models.artifact import Artifact
 from optimize import augment, trainer
-from optimize.teacher import (ModelConfig, card_for, config_from_args, evaluate_split, hardware, setup_logging,
-                              summary_json)
+from optimize.kd import TEACHER_TTA, CacheMismatch, LogitCache, kd_loss, online_loss_fn  # noqa: F401 (re-exported)
+from optimize.teacher import ModelConfig, card_for, evaluate_split, summary_json
 
 log = logging.getLogger(__name__)
-
-
-def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, labels: torch.Tensor,
-            temperature: float = 4.0, alpha: float = 0.9) -> torch.Tensor:
-    """alpha · T² · KL(softmax(t/T) ‖ softmax(s/T)) + (1 − alpha) · CE(s, y)   (Hinton et al., 2015)."""
-    t = temperature
-    soft = F.kl_div(F.log_softmax(student_logits / t, dim=1), F.log_softmax(teacher_logits / t, dim=1),
-                    reduction="batchmean", log_target=True) * (t * t)
-    hard = F.cross_entropy(student_logits, labels)
-    return alpha * soft + (1 - alpha) * hard
-
-
-class CacheMismatch(ValueError):
-    """A logit cache on disk was built for another teacher, data set or augmentation."""
-
-
-def _teacher_forward(teachers: list[tuple[torch.nn.Module, Preprocess]], images: np.ndarray,
-                     params: torch.Tensor, batch_size: int = 256) -> torch.Tensor:
-    """Mean logits of the teachers on the augmented faces ``apply(images, params)`` (each at its own size)."""
-    total = None
-    for model, pre in teachers:
-        imgs = torch.from_numpy(np.ascontiguousarray(resize_all(images, pre)))
-        chunks = []
-        with torch.no_grad():
-            for i in range(0, len(imgs), batch_size):
-                x = trainer.to_input(augment.apply(imgs[i:i + batch_size], params[i:i + batch_size]), pre)
-                chunks.append(model(x).float())
-        logits = torch.cat(chunks)
-        total = logits if total is None else total + logits
-    return total / len(teachers)
-
-
-class LogitCache:
-    """Teacher logits per (cached epoch, training image), with the augmentation rows that produced them."""
-
-    def __init__(self, root: Path, meta: dict[str, Any]):
-        self.root = Path(root)
-        self.meta = meta
-        self.epochs = int(meta["epochs"])
-        self._loaded: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-
-    # ------------------------------------------------------------------ identity
-    @staticmethod
-    def describe(teachers: list[Artifact], data_hash: str, n: int, aug: augment.AugConfig, seed: int,
-                 epochs: int, train_hash: str) -> dict[str, Any]:
-        meta = {"format": "ferry.logit_cache/1", "teachers": sorted(t.sha256 for t in teachers),
-                "data_hash": data_hash, "train_hash": train_hash, "n": n, "aug": aug.to_dict(), "seed": seed,
-                "epochs": epochs}
-        return json.loads(json.dumps(meta))  # the form it takes on disk (tuples become lists)
-
-    @staticmethod
-    def key(meta: dict[str, Any]) -> str:
-        return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:24]
-
-    @classmethod
-    def open(cls, root: Path, expect: dict[str, Any]) -> "LogitCache":
-        root = Path(root)
-        meta_path = root / "meta.json"
-        if not meta_path.exists():
-            raise CacheMismatch(f"{root}: not a logit cache (no meta.json)")
-        meta = json.loads(meta_path.read_text())
-        diffs = [k for k in sorted(set(meta) | set(expect)) if k not in ("complete",) and meta.get(k) != expect.get(k)]
-        if diffs:
-            what = ", ".join(f"{k} (cache {str(meta.get(k))[:40]!r} vs wanted {str(expect.get(k))[:40]!r})"
-                             for k in diffs)
-            raise CacheMismatch(f"{root}: logit cache was built for another run: {what}; delete it or use another "
-                                f"cache_dir")
-        return cls(root, meta)
-
-    @classmethod
-    def build(cls, teachers: list[Artifact], train_x: np.ndarray, data_hash: str, aug: augment.AugConfig,
-              seed: int, epochs: int, cache_dir: Path) -> "LogitCache":
-        """Open the matching cache under ``cache_dir`` or compute the missing epochs (resumable per epoch)."""
-        train_hash = hashlib.sha256(np.ascontiguousarray(train_x).tobytes()).hexdigest()
-        meta = cls.describe(teachers, data_hash, len(train_x), aug, seed, epochs, train_hash)
-        root = Path(cache_dir) / cls.key(meta)
-        root.mkdir(parents=True, exist_ok=True)
-        if not (root / "meta.json").exists():
-            write_json_atomic(root / "meta.json", meta)
-        cache = cls.open(root, meta)
-        missing = [e for e in range(epochs) if not cache._epoch_file(e).exists()]
-        if missing:
-            models = [(m, Preprocess.from_dict(card["preprocessing"]))
-                      for m, card in (checkpoint.load_model(t.path) for t in teachers)]
-            t0 = time.time()
-            for e in tqdm(missing, desc="cache teacher logits", unit="epoch"):
-                params = augment.sample_params(len(train_x), aug, augment.epoch_generator(seed + 7919, e))
-                logits = _teacher_forward(models, train_x, params)
-                with atomic_path(cache._epoch_file(e)) as tmp:
-                    save_file({"params": params.contiguous(), "logits": logits.contiguous()}, str(tmp))
-            log.info("distill: cached %d epoch(s) of teacher logits for %d images in %.0f s -> %s", len(missing),
-                     len(train_x), time.time() - t0, root)
-        return cache
-
-    # ------------------------------------------------------------------ access
-    def _epoch_file(self, e: int) -> Path:
-        return self.root / f"epoch_{e:04d}.safetensors"
-
-    def _get(self, epoch: int) -> tuple[torch.Tensor, torch.Tensor]:
-        e = epoch % self.epochs
-        if e not in self._loaded:
-            with safe_open(str(self._epoch_file(e)), framework="pt") as f:
-                self._loaded = {e: (f.get_tensor("params"), f.get_tensor("logits"))}
-        return self._loaded[e]
-
-    def params(self, epoch: int) -> torch.Tensor:
-        return self._get(epoch)[0]
-
-    def logits(self, epoch: int) -> torch.Tensor:
-        return self._get(epoch)[1]
-
-    def loss_fn(self, temperature: float, alpha: float) -> trainer.LossFn:
-        def fn(logits: torch.Tensor, y: torch.Tensor, idx: torch.Tensor, epoch: int, _p: torch.Tensor) -> torch.Tensor:
-            return kd_loss(logits, self.logits(epoch)[idx], y, temperature, alpha)
-
-        return fn
-
-
-def online_loss_fn(teachers: list[Artifact], train_x: np.ndarray, temperature: float,
-                   alpha: float) -> trainer.LossFn:
-    """KD with the teacher run on every batch (the baseline the cache is measured against)."""
-    models = [(m, Preprocess.from_dict(card["preprocessing"]))
-              for m, card in (checkpoint.load_model(t.path) for t in teachers)]
-
-    def fn(logits: torch.Tensor, y: torch.Tensor, idx: torch.Tensor, _epoch: int, p: torch.Tensor) -> torch.Tensor:
-        t = _teacher_forward(models, train_x[idx.numpy()], p)
-        return kd_loss(logits, t, y, temperature, alpha)
-
-    return fn
 
 
 @dataclass(frozen=True)
@@ -177,6 +37,7 @@ class DistillConfig:
     mode: str = "cached"  # "cached" | "online" | "none" (plain student, no teacher)
     temperature: float = 4.0
     alpha: float = 0.9
+    teacher_tta: str = "none"  # "none" | "flip": teacher logits averaged over the face and its mirror
     cache_dir: str = ""  # "" = $FERRY_CACHE_DIR/logits (default ~/.cache/ferry/logits)
     cache_epochs: int = 0  # augmentations cached; 0 = loop.epochs (cycled when fewer)
     data: DataConfig = field(default_factory=DataConfig)
@@ -191,6 +52,8 @@ class DistillConfig:
             errs.append(f"temperature must be > 0, got {self.temperature}")
         if not 0 <= self.alpha <= 1:
             errs.append(f"alpha must be in [0, 1], got {self.alpha}")
+        if self.teacher_tta not in TEACHER_TTA:
+            errs.append(f"teacher_tta must be one of {list(TEACHER_TTA)}, got {self.teacher_tta!r}")
         if errs:
             raise ValueError("DistillConfig: " + "; ".join(errs))
 
@@ -215,17 +78,19 @@ def distill(src: Artifact, cfg: DistillConfig, out_dir: Path, prepared: Prepared
         t0 = time.time()
         if trainer._rank() == 0:
             cache = LogitCache.build(teachers, data.train_x, data.content_hash, cfg.aug, cfg.loop.seed,
-                                     cfg.cache_epochs or cfg.loop.epochs, default_cache_dir(cfg))
+                                     cfg.cache_epochs or cfg.loop.epochs, default_cache_dir(cfg), cfg.teacher_tta,
+                                     cfg.loop.bf16)
         trainer.init_distributed()
         if trainer._world() > 1:
             torch.distributed.barrier()
             if trainer._rank() != 0:
                 cache = LogitCache.build(teachers, data.train_x, data.content_hash, cfg.aug, cfg.loop.seed,
-                                         cfg.cache_epochs or cfg.loop.epochs, default_cache_dir(cfg))
+                                         cfg.cache_epochs or cfg.loop.epochs, default_cache_dir(cfg),
+                                         cfg.teacher_tta, cfg.loop.bf16)
         t_cache = time.time() - t0
         loss_fn, params_fn = cache.loss_fn(cfg.temperature, cfg.alpha), cache.params
     elif cfg.mode == "online":
-        loss_fn = online_loss_fn(teachers, data.train_x, cfg.temperature, cfg.alpha)
+        loss_fn = online_loss_fn(teachers, data.train_x, cfg.temperature, cfg.alpha, cfg.teacher_tta)
     best_tmp = out_dir / "work" / "best.safetensors"
 
     def on_best(m: torch.nn.Module, st: trainer.TrainState) -> None:
@@ -262,18 +127,12 @@ def distill(src: Artifact, cfg: DistillConfig, out_dir: Path, prepared: Prepared
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="ferry-distill", description="Distil a teacher artifact into a student.")
-    ap.add_argument("--teacher", required=True, help="teacher artifact (.safetensors with its .artifact.json)")
-    ap.add_argument("--config", help="TOML with DistillConfig fields and [student] [data] [loop] [aug] tables")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--out", default="artifacts/student")
-    args = ap.parse_args(argv)
-    setup_logging()
-    cfg = config_from_args(DistillConfig, args.config, args.set)
-    art = distill(Artifact.load(args.teacher), cfg, Path(args.out))
-    if art is not None:
-        print(summary_json(art))
-    return 0
+    return cfgio.stage_main(DistillConfig, distill, argv, prog="ferry-distill",
+                            description="Distil a teacher artifact into a student.", out="artifacts/student",
+                            load=Artifact.load,
+                            inputs=[cfgio.Input("--teacher", "teacher artifact (.safetensors with its .artifact.json)")],
+                            config_help="TOML with DistillConfig fields and [student] [data] [loop] [aug] tables",
+                            set_example="loop.epochs=3", summary=summary_json)
 
 
 if __name__ == "__main__":

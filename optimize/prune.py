@@ -5,18 +5,17 @@
 Each of ``steps`` iterations removes a share of the channels of every prunable group (the classifier is ignored,
 widths are rounded to multiples of ``round_to`` so the int8 kernels stay SIMD-friendly), ranked by ``importance``
 (L2 magnitude, or first-order Taylor from a few labelled batches), then fine-tunes for ``recovery_epochs`` with the
-KD loss against the teacher's cached logits (``optimize.distill.LogitCache``), keeping the best epoch by
+KD loss against the teacher's cached logits (``optimize.kd.LogitCache``), keeping the best epoch by
 validation accuracy.
 
 The output reloads without pickles: the safetensors file holds the pruned state_dict, and its card holds the
-Torch-Pruning *pruning history* (root module, in/out, channel indices) as JSON; :func:`load_pruned` rebuilds the
-original architecture from the card and replays the history on it before loading the weights. Resumable: a
-finished step is checkpointed in ``out_dir/work/step<k>.safetensors``; rerunning continues after it.
+Torch-Pruning *pruning history* (root module, in/out, channel indices) as JSON; ``models.checkpoint.load_model``
+rebuilds the original architecture from the card and replays the history on it before loading the weights.
+Resumable: a finished step is checkpointed in ``out_dir/work/step<k>.safetensors``; rerunning continues after it.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
@@ -30,19 +29,21 @@ import torch.nn.functional as F
 import torch_pruning as tp
 from torch import nn
 
+from ferry import config as cfgio
+from ferry.hostinfo import hardware
 from ferry.splits import DataConfig, Prepared, prepare
 from ferry_robot import LABELS
 from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from models.artifact import Artifact
+from models.checkpoint import PRUNING_FORMAT, PRUNING_KEY, history_json, layer_widths
 from optimize import augment, trainer
 from profiles import stats
 
 log = logging.getLogger(__name__)
 
 IMPORTANCES = ("l2", "taylor")
-PRUNING_KEY = "pruning"  # card key holding the replayable pruning record
-PRUNING_FORMAT = "ferry.pruning/1"
+load_pruned = checkpoint.load_model  # old name: every checkpoint, pruned or not, loads with models.checkpoint
 
 
 class PruneError(ValueError):
@@ -118,52 +119,9 @@ def classifier_layers(model: nn.Module, num_classes: int) -> list[nn.Module]:
     return found
 
 
-def layer_widths(model: nn.Module) -> dict[str, int]:
-    """Output width of every conv/linear layer, by module name (what the card records and replay checks)."""
-    return {n: (m.out_channels if isinstance(m, nn.Conv2d) else m.out_features)
-            for n, m in model.named_modules() if isinstance(m, (nn.Conv2d, nn.Linear))}
-
-
 def _input_shape(card: dict[str, Any]) -> list[int]:
     pre = Preprocess.from_dict(card["preprocessing"])
     return [1, pre.channels, *pre.size]
-
-
-def _history_json(history: list) -> list[list]:
-    return [[str(n), bool(out), [int(i) for i in idx]] for n, out, idx in history]
-
-
-def _replay(model: nn.Module, record: dict[str, Any], where: str) -> nn.Module:
-    if record.get("format") != PRUNING_FORMAT:
-        raise PruneError(f"{where}: pruning record format {record.get('format')!r}, expected {PRUNING_FORMAT!r}")
-    example = torch.zeros(record["example_input_shape"])
-    model.eval()
-    dg = tp.DependencyGraph().build_dependency(model, example_inputs=example)
-    dg.load_pruning_history([list(h) for h in record["history"]])
-    got = layer_widths(model)
-    want = record["widths"]
-    bad = [f"{k}: replayed {got.get(k)} != recorded {v}" for k, v in want.items() if got.get(k) != v]
-    if bad:
-        raise PruneError(f"{where}: replaying the pruning history gave other widths ({len(bad)} layers): "
-                         + "; ".join(bad[:8]) + " — was the architecture or Torch-Pruning version changed?")
-    return model
-
-
-def load_pruned(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
-    """Load any ferry checkpoint, pruned or not, without pickles: rebuild from the card, replay the pruning
-    history (if the card has one), load the state_dict strictly. Returns (model in eval mode, card)."""
-    path = Path(path)
-    card = checkpoint.read_card(path)
-    if PRUNING_KEY not in card:
-        return checkpoint.load_model(path)
-    model = checkpoint.build_from_card(card)
-    _replay(model, card[PRUNING_KEY], str(path))
-    state = checkpoint.load_state(path)
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise checkpoint.CheckpointError(f"{path}: weights do not fit the replayed pruned {card['arch']}: {e}") from e
-    return model.eval(), card
 
 
 def pruned_card(base: dict[str, Any], model: nn.Module, history: list, example_shape: list[int],
@@ -172,7 +130,7 @@ def pruned_card(base: dict[str, Any], model: nn.Module, history: list, example_s
     card = {k: base[k] for k in keep if k in base}
     card.setdefault("labels", list(LABELS))
     card[PRUNING_KEY] = {"format": PRUNING_FORMAT, "library": f"torch-pruning {getattr(tp, '__version__', '?')}",
-                         "example_input_shape": list(example_shape), "history": _history_json(history),
+                         "example_input_shape": list(example_shape), "history": history_json(history),
                          "widths": layer_widths(model)}
     card["params"] = registry.count_params(model)
     card["macs"] = registry.count_macs(model, tuple(example_shape))
@@ -229,14 +187,14 @@ def _recover(model: nn.Module, data: Prepared, pre: Preprocess, cfg: PruneConfig
 
 
 def _logit_cache(teacher: Artifact, data: Prepared, cfg: PruneConfig) -> Any:
-    """The teacher's logits on the recovery epochs' augmented faces: the lead's ``optimize.distill.LogitCache``,
-    so a cache built by the distill run (same teacher, data, aug, seed and epochs) is reused, not recomputed."""
+    """The teacher's logits on the recovery epochs' augmented faces: ``optimize.kd.LogitCache``, the distill
+    stage's, so a cache built by the distill run (same teacher, data, aug, seed and epochs) is reused."""
     from ferry.data import default_cache_dir
-    from optimize import distill
+    from optimize.kd import LogitCache
 
     cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir() / "logits"
-    return distill.LogitCache.build([teacher], data.train_x, data.content_hash, cfg.aug, cfg.loop.seed,
-                                    cfg.cache_epochs or cfg.steps * cfg.recovery_epochs, cache_dir)
+    return LogitCache.build([teacher], data.train_x, data.content_hash, cfg.aug, cfg.loop.seed,
+                            cfg.cache_epochs or cfg.steps * cfg.recovery_epochs, cache_dir)
 
 
 class _Shifted:
@@ -267,7 +225,7 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
     (default: ``src`` itself, i.e. the unpruned model teaches its pruned self). Returns the pruned Artifact."""
     out_dir = Path(out_dir)
     work = out_dir / "work"
-    model, card = load_pruned(src.path)
+    model, card = checkpoint.load_model(src.path)
     pre = Preprocess.from_dict(card["preprocessing"])
     num_classes = int(card["num_classes"])
     shape = _input_shape(card)
@@ -283,7 +241,7 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
     # the pruner sees src as loaded (already pruned if src was); a resumed run replays its finished steps on it
     pruner = _make_pruner(model, cfg, example, num_classes)
     if base_history:  # src was already pruned: the pruner's DG must know it so new history extends it
-        pruner.DG._pruning_history = [list(h) for h in _history_json(base_history)]
+        pruner.DG._pruning_history = [list(h) for h in history_json(base_history)]
     done = sorted(int(p.stem[4:]) for p in work.glob("step*.safetensors")) if work.exists() else []
     history_rows: list[dict[str, Any]] = []
     if done:
@@ -295,7 +253,7 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
                              f"{work} or pick another out_dir to start afresh")
         new = [list(h) for h in step_card[PRUNING_KEY]["history"][len(base_history):]]
         pruner.DG.load_pruning_history(new)  # replays only this run's steps (src's own history is applied)
-        pruner.DG._pruning_history = [list(h) for h in _history_json(base_history)] + new
+        pruner.DG._pruning_history = [list(h) for h in history_json(base_history)] + new
         pruner.current_step = k
         model.load_state_dict(checkpoint.load_state(work / f"step{k}.safetensors"))
         history_rows = list(step_card.get("steps", []))
@@ -344,14 +302,12 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
              "data_hash": data.content_hash}
     checkpoint.save_model(final, model, pruned_card(card, model, pruner.pruning_history(), shape, extra))
     # prove the file reloads through the pickle-free path before recording it
-    again, _ = load_pruned(final)
+    again, _ = checkpoint.load_model(final)
     with torch.no_grad():
         x = torch.from_numpy(pre.normalize(data.test_x[:8]))
         diff = float((again(x) - model(x)).abs().max())
     if diff > 1e-4:
         raise PruneError(f"{final}: reloaded model differs from the pruned model (max |Δlogit| {diff:.2e})")
-    from optimize.teacher import hardware
-
     art = Artifact.create(
         name=name, stage="pruned", path=final, config=asdict(cfg), preprocessing=pre.to_dict(), parent=src,
         metrics={"params": params1, "params_parent": params0, "macs": macs1, "macs_parent": macs0,
@@ -374,24 +330,16 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
 
 # ------------------------------------------------------------------------------------------------ CLI
 def main(argv: list[str] | None = None) -> int:
-    from optimize.teacher import config_from_args, setup_logging
-
-    ap = argparse.ArgumentParser(prog="ferry-prune", description="Structurally prune a ferry model (resumable).")
-    ap.add_argument("--src", required=True, help="model file (or its .artifact.json) to prune")
-    ap.add_argument("--teacher", help="teacher artifact for KD recovery (default: the unpruned src)")
-    ap.add_argument("--config", help="TOML with PruneConfig keys and [data] [loop] [aug] tables")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, e.g. ratio=0.6")
-    ap.add_argument("--out", default="artifacts/pruned", help="output folder")
-    args = ap.parse_args(argv)
-    setup_logging()
-    cfg = config_from_args(PruneConfig, args.config, args.set)
-    src = Artifact.load(args.src)
-    teacher = Artifact.load(args.teacher) if args.teacher else None
-    art = prune(src, cfg, Path(args.out), teacher=teacher)
-    m = art.metrics
-    print(json.dumps({"artifact": str(art.record_path), "params": m["params"], "macs": m["macs"],
-                      "agreement_with_parent": m["agreement_with_parent"], "test_accuracy": m["test"]["accuracy"]}))
-    return 0
+    return cfgio.stage_main(
+        PruneConfig, prune, argv, prog="ferry-prune", description="Structurally prune a ferry model (resumable).",
+        out="artifacts/pruned", load=Artifact.load,
+        inputs=[cfgio.Input("--src", "model file (or its .artifact.json) to prune"),
+                cfgio.Input("--teacher", "teacher artifact for KD recovery (default: the unpruned src)", False)],
+        config_help="TOML with PruneConfig keys and [data] [loop] [aug] tables", set_example="ratio=0.6",
+        errors=(PruneError, checkpoint.CheckpointError),
+        summary=lambda art: {"artifact": str(art.record_path), "params": art.metrics["params"],
+                             "macs": art.metrics["macs"], "agreement_with_parent": art.metrics["agreement_with_parent"],
+                             "test_accuracy": art.metrics["test"]["accuracy"]})
 
 
 if __name__ == "__main__":

@@ -28,11 +28,13 @@ from typing import Any
 
 import numpy as np
 
+from ferry import hostinfo
+from ferry.config import setup_logging
+
 log = logging.getLogger(__name__)
 
 ONNX_SUFFIXES = (".onnx",)
 TORCH_SUFFIXES = (".safetensors", ".pt", ".pth")
-ISA_FLAGS = ("avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16")
 _REPO = Path(__file__).resolve().parents[1]
 
 
@@ -42,20 +44,18 @@ class MeasureError(RuntimeError):
 
 # ---------------------------------------------------------------------------------------------------------- host
 def host_info(cores: int | None = None) -> dict[str, Any]:
-    """CPU model, ISA flags (of the ones that matter to onnxruntime), cores, affinity and load of this host.
+    """CPU model, ISA flags (``ferry.hostinfo.ISA_FLAGS``), cores, affinity and load of this host.
 
-    Read from /proc/cpuinfo (not ``optimize.teacher.hardware``, which imports torch: the latency worker must not).
+    Read from /proc/cpuinfo (not ``hostinfo.hardware``, which imports torch: the latency worker must not).
     """
-    from ferry.hostinfo import cpu_model_and_flags
-
-    model, flags = cpu_model_and_flags()
+    model, flags = hostinfo.cpu_model_and_flags()
     try:
         affinity = sorted(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         affinity = list(range(os.cpu_count() or 1))
     import platform
 
-    out = {"cpu": model, "isa": [f for f in ISA_FLAGS if f in flags], "machine": platform.machine(),
+    out = {"cpu": model, "isa": hostinfo.isa(flags), "machine": platform.machine(),
            "cpu_count": os.cpu_count(), "affinity": affinity, "loadavg_1m": round(os.getloadavg()[0], 2)}
     if cores is not None:
         out["cores_requested"] = cores
@@ -212,18 +212,24 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
     if spec["kind"] == "onnx":
         import onnxruntime as ort
 
+        from ferry.ort import session_options
+
         rss_base = _rss_mb()
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = cores
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so = session_options(cores)
         t0 = time.perf_counter()
         sess = ort.InferenceSession(spec["path"], so, providers=["CPUExecutionProvider"])
         load_s = time.perf_counter() - t0
         name = sess.get_inputs()[0].name
 
-        def run(batch):
-            return sess.run(None, {name: pre(batch)})[0]
+        from ferry_robot import tta as tta_mod
+
+        mode = spec.get("tta", "none")
+        n_views = tta_mod.N_VIEWS[mode]
+
+        def run(batch):  # the robot's classifier: resize, TTA views, one session call, merge
+            pixels = np.stack([pre.resize(c) for c in batch])
+            v = tta_mod.views(pixels, mode)
+            return tta_mod.merge(sess.run(None, {name: pre.normalize(v.reshape(-1, *v.shape[2:]))})[0], n_views)
 
         runtime = {"onnxruntime": ort.__version__, "intra_op_num_threads": cores, "providers": sess.get_providers()}
     else:
@@ -237,8 +243,10 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
         p = load_predictor(spec["path"], threads=cores)
         load_s = time.perf_counter() - t0
 
+        from ferry.evaluate import predict
+
         def run(batch):
-            return p.predict_logits(batch)
+            return predict(p, batch, spec.get("tta", "none"))
 
         runtime = {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
     m = spec["measure"]
@@ -262,7 +270,7 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
 def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
     """Predict every test image; writes per-item predictions (keys, labels, scores) to spec['preds']."""
     from ferry.data import load_folder
-    from ferry.evaluate import OnnxPredictor, load_predictor, summarize
+    from ferry.evaluate import OnnxPredictor, load_predictor, predict, summarize
     from ferry_robot import LABELS
     from ferry_robot.preprocess import Preprocess
     from profiles.stats import Z95, Z98, per_class_recall_ci, wilson_ci
@@ -284,7 +292,7 @@ def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
     chunks = []
     for i in tqdm(range(0, len(data), 256), desc="accuracy", unit="batch", leave=False, file=sys.stderr):
-        chunks.append(pred.predict_logits(data.images[i:i + 256]))
+        chunks.append(predict(pred, data.images[i:i + 256], spec.get("tta", "none")))
     scores = np.concatenate(chunks).astype(np.float32)
     wall = time.perf_counter() - t0
     y_pred = scores.argmax(1)
@@ -298,6 +306,7 @@ def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
     out["split"] = "test (every image under DATA/test/)"
     out["wall_s"] = wall
     out["scores_are"] = spec.get("output_kind", "logits")
+    out["tta"] = spec.get("tta", "none")
     if spec["kind"] == "onnx" and spec.get("output_kind") == "logits":
         # A graph without a final Softmax whose rows all sum to 1 would be mislabelled: say so.
         sums = scores.sum(1)
@@ -337,13 +346,14 @@ def _run_worker(kind: str, spec: dict[str, Any], work_dir: Path, tag: str, timeo
     return json.loads(out_path.read_text())
 
 
-def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path) -> dict[str, Any]:
-    """Every figure of one artifact (an :class:`models.artifact.Artifact`) against ``profile``."""
+def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta: str = "none") -> dict[str, Any]:
+    """Every figure of one artifact (an :class:`models.artifact.Artifact`) against ``profile``, run as the robot
+    would run it under test-time augmentation ``tta`` (``ferry_robot.tta``: accuracy and latency both)."""
     work_dir = Path(work_dir)
     path = Path(art.path)
     kind = kind_of(path)
-    tag = f"{art.name}-{art.sha256[:12]}".replace("/", "_")
-    rec: dict[str, Any] = {"name": art.name, "stage": art.stage, "kind": kind, "path": str(path),
+    tag = f"{art.name}-{art.sha256[:12]}".replace("/", "_") + ("" if tta == "none" else f"-tta_{tta}")
+    rec: dict[str, Any] = {"name": art.name, "stage": art.stage, "kind": kind, "path": str(path), "tta": tta,
                            "sha256": art.sha256, "parent_sha256": art.parent_sha256, "lineage": art.lineage,
                            "preprocessing": art.preprocessing}
     counts = {k: art.metrics[k] for k in ("params", "macs") if isinstance(art.metrics.get(k), (int, float))}
@@ -360,11 +370,9 @@ def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path) -> 
     rec["params"], rec["macs"] = counts.get("params"), counts.get("macs")
     rec["counts_source"] = source if counts else None
     m = profile.measure
-    base = {"path": str(path), "kind": kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing}
-    labels = art.config.get("labels") if isinstance(art.config.get("labels"), list) else None
-    from ferry_robot import LABELS
-
-    labels = labels or list(LABELS)
+    base = {"path": str(path), "kind": kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing,
+            "tta": tta}
+    labels = list(art.labels)
     rec["labels"] = labels
     timeout = 4 * m.max_seconds + 600
     t0 = time.perf_counter()
@@ -452,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("spec")
     ap.add_argument("out")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    setup_logging(logging.WARNING)
     return _worker_main(args.worker, args.spec, args.out)
 
 

@@ -1,19 +1,97 @@
-"""The profile report: a Markdown table like the paper's Table 1, plots, and the Pareto frontier.
+"""The profile report: a Markdown table in the layout of the paper's Table 1, plots, and the Pareto frontier.
 
-``write_report(report, out_dir)`` writes ``profile.md``, ``accuracy_vs_size.png`` (accuracy with 98 % CI error bars
-against file size, Pareto frontier marked), ``accuracy_vs_latency.png`` and ``confusion.png`` (row-normalised
-confusion matrix per artifact). The JSON with every figure is written by :mod:`profiles.run`.
+``write_report(report, out_dir, peers=None)`` writes ``profile.md``, ``accuracy_vs_size.png`` (accuracy with 98 %
+CI error bars against file size, log scale, Pareto frontier marked), ``accuracy_vs_latency.png`` and
+``confusion.png`` (row-normalised confusion matrix per artifact). The JSON with every figure is written by
+:mod:`profiles.run`.
+
+Table 1 lists, top to bottom: the paper's rows as quoted figures (:data:`PAPER_TABLE1`, marked "quoted, not
+measured here": no CI, latency or gate), ferry's measured artifacts, then the peers measured by
+``benchmarks/bench_peers.py`` when its ``--json-out`` file (format ``ferry.peers/1``) is given as ``peers``. The
+accuracy-vs-size plot shows all three kinds, each with its own marker; quoted points carry no error bar.
+
+Re-render a report with the peers beside it: ``python -m profiles.report OUT/profile.json --peers PEERS.json``.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import logging
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ferry.io import atomic_path, write_bytes_atomic
+
+log = logging.getLogger(__name__)
+
+QUOTED = "quoted, not measured here"
+PEERS_FORMAT = "ferry.peers/1"
+
+
+@dataclass(frozen=True)
+class QuotedRow:
+    """A figure quoted from a publication: accuracy (fraction) and file size (MB as the source states it)."""
+    name: str
+    accuracy: float
+    size_mb: float
+    source: str = "the paper's Table 1 (FER2013 PublicTest)"
+
+
+# The paper's Table 1, as quoted in issue 10; not reproduced here (no CI, latency or host is given for them).
+PAPER_TABLE1 = (
+    QuotedRow("MobileNet", 0.6611, 14.5),
+    QuotedRow("EfficientNetV2-B0", 0.7000, 139.0),
+    QuotedRow("ConvNeXt-XLarge", 0.7227, 3900.0),
+)
+
+
+# ---------------------------------------------------------------------------------------------------------- peers
+def load_peers(src: str | Path | dict[str, Any] | None) -> dict[str, Any] | None:
+    """A ``benchmarks/bench_peers.py --json-out`` record (path or dict), checked; None passes through.
+
+    Raises ValueError naming every missing field, so a wrong file fails before any plot is drawn."""
+    if src is None:
+        return None
+    where = "peers record"
+    if not isinstance(src, dict):
+        where = str(src)
+        try:
+            src = json.loads(Path(src).read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{where}: cannot read the peers JSON ({e}); write it with benchmarks/bench_peers.py "
+                             f"--json-out FILE") from e
+    problems = []
+    if src.get("format") != PEERS_FORMAT:
+        problems.append(f"format is {src.get('format')!r}, expected {PEERS_FORMAT!r}")
+    rows = src.get("peers")
+    if not isinstance(rows, list) or not rows:
+        problems.append("no 'peers' rows")
+        rows = []
+    for i, r in enumerate(rows):
+        for key in ("name", "accuracy", "size"):
+            if key not in r:
+                problems.append(f"peers[{i}] has no {key!r}")
+        a = r.get("accuracy") or {}
+        for key in ("n", "accuracy", "ci98_low", "ci98_high", "ci95_low", "ci95_high"):
+            if key not in a:
+                problems.append(f"peers[{i}].accuracy has no {key!r}")
+    if problems:
+        raise ValueError(f"{where}: not a bench_peers record: " + "; ".join(problems))
+    return src
+
+
+def _peer_rows(peers: dict[str, Any] | None) -> list[dict[str, Any]]:
+    return list(peers["peers"]) if peers else []
+
+
+def _peer_name(r: dict[str, Any], peers: dict[str, Any]) -> str:
+    sub = peers.get("subset")
+    return r["name"] + (f" (subset n={r['accuracy']['n']})" if sub else "")
 
 
 # ---------------------------------------------------------------------------------------------------------- pareto
@@ -63,13 +141,19 @@ def _si(n: Any) -> str:
     return f"{n:.0f}"
 
 
-def table(report: dict[str, Any]) -> str:
+def table(report: dict[str, Any], peers: dict[str, Any] | None = None,
+          quoted: tuple[QuotedRow, ...] = PAPER_TABLE1) -> str:
+    """Table 1: quoted rows (marked), then ferry's measured artifacts, then the measured peers."""
     level = report["profile"]["accuracy"]["ci_level"]
     n_faces = report["profile"]["latency"]["faces_per_frame"]
     head = ["Model", "Stage", "Accuracy", f"{level}% CI (Wilson)", f"{level}% CI (normal)",
             f"Δ vs teacher [{level}% CI], McNemar p", "Size MB (MiB)", "Params", "MACs", "Face p50 / p95 / p99 ms",
             f"Frame ({n_faces} faces) p95 ms", "Peak RSS MB", "Pareto", "Verdict"]
     rows = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for q in quoted:
+        rows.append("| " + " | ".join([
+            f"{q.name} †", "paper", f"{q.accuracy:.4f}", "—", "—", "—", f"{q.size_mb:,.1f} (as quoted)", "—", "—",
+            "—", "—", "—", "", f"*{QUOTED}*"]) + " |")
     for r in report["artifacts"]:
         a = r.get("accuracy") or {}
         t = r.get("vs_teacher")
@@ -87,10 +171,54 @@ def table(report: dict[str, Any]) -> str:
             f"{r['size']['mb']:.3f} ({r['size']['mib']:.3f})", _si(r.get("params")), _si(r.get("macs")),
             f"{_f(f['median_ms'], '.2f')} / {_f(f['p95_ms'], '.2f')} / {_f(f['p99_ms'], '.2f')}",
             _f(fr["p95_ms"], ".2f"), _f(r.get("rss_peak_mb"), ".0f"), "★" if r.get("pareto") else "", verdict]) + " |")
+    for r in _peer_rows(peers):
+        a = r["accuracy"]
+        L = r.get("latency") or {}
+        f, fr = L.get("face") or {}, L.get("frame") or {}
+        v = r.get("vs_ferry")
+        rows.append("| " + " | ".join([
+            _peer_name(r, peers), "peer", _f(a.get("accuracy"), ".4f"),
+            f"[{_f(a.get(f'ci{level}_low'), '.4f')}, {_f(a.get(f'ci{level}_high'), '.4f')}]",
+            f"[{_f(a.get(f'normal_ci{level}_low'), '.4f')}, {_f(a.get(f'normal_ci{level}_high'), '.4f')}]",
+            (f"ferry `{v['name']}` − peer: {v['diff']:+.4f} [{v[f'diff_ci{level}_low']:+.4f}, "
+             f"{v[f'diff_ci{level}_high']:+.4f}], p={v['mcnemar_p']:.2g}") if v else "—",
+            f"{r['size']['mb']:.3f} ({r['size']['mib']:.3f})", _si(r.get("params")), _si(r.get("macs")),
+            f"{_f(f.get('median_ms'), '.2f')} / {_f(f.get('p95_ms'), '.2f')} / {_f(f.get('p99_ms'), '.2f')}",
+            _f(fr.get("p95_ms"), ".2f"), "—", "", "not gated (peer)"]) + " |")
     return "\n".join(rows)
 
 
-def markdown(report: dict[str, Any], plots: dict[str, str]) -> str:
+def _peers_notes(report: dict[str, Any], peers: dict[str, Any] | None, level: int) -> list[str]:
+    """What the quoted and peer rows are, where they came from, and whether they share the artifacts' data."""
+    lines = [f"† {QUOTED}: figures from the paper's Table 1 (FER2013 PublicTest) as quoted; no CI, latency, RSS or "
+             f"gate for them, and their sizes are the paper's MB."]
+    if not peers:
+        return lines + ["Peers: none given (run `benchmarks/bench_peers.py --json-out FILE` and pass it as "
+                        "`--peers FILE` to `python -m profiles.report`)."]
+    host = peers.get("host") or {}
+    ls = peers.get("latency_settings") or {}
+    r0 = peers["peers"][0]
+    src = r0.get("source") or {}
+    lines.append(
+        f"Peer rows: measured here by `benchmarks/bench_peers.py` ({peers.get('created')}), `{src.get('package')}` "
+        f"{src.get('version') or '(unknown version)'} `{src.get('file')}` (sha256 {str(src.get('sha256'))[:12]}) "
+        f"ported to ONNX; size = the weights file as shipped ({r0['size']['mb']:.2f} MB; the ONNX port is "
+        f"{(r0.get('onnx_size') or {}).get('mb', float('nan')):.2f} MB); accuracy on `{peers.get('data')}` "
+        f"n={r0['accuracy']['n']}, {level}% Wilson CI; latency end to end (preprocessing of a "
+        f"{ls.get('crop_size', '?')}-px crop + onnxruntime) in the benchmark's own process on {host.get('cpu')}, "
+        f"ISA {', '.join(host.get('isa') or []) or '-'}, {peers.get('cores')} pinned cores, load average "
+        f"{host.get('loadavg_1m')}; the Δ column is ferry − peer on the same images, matched by key.")
+    if peers.get("subset"):
+        lines.append(f"**The peer rows are from a subset** ({peers['subset']['limit']} of {peers['subset']['of']} "
+                     f"images): rerun bench_peers without --limit for the figures to compare.")
+    hashes = {(r.get("accuracy") or {}).get("data_hash") for r in report["artifacts"]} - {None}
+    if peers.get("data_hash") and hashes and peers["data_hash"] not in hashes:
+        lines.append(f"**Warning:** the peers were measured on data {peers['data_hash'][:12]}, the artifacts on "
+                     f"{', '.join(sorted(h[:12] for h in hashes))}: the rows are not on the same images.")
+    return lines
+
+
+def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any] | None = None) -> str:
     p = report["profile"]
     level = p["accuracy"]["ci_level"]
     host = report["host"]
@@ -116,8 +244,9 @@ def markdown(report: dict[str, Any], plots: dict[str, str]) -> str:
         "after warm-up; size MB = 10^6 bytes, MiB = 2^20 bytes; ★ = on the Pareto frontier of accuracy lower bound "
         "(higher), size and face p95 (lower).",
         "",
-        table(report),
+        table(report, peers),
         "",
+        *(x for line in _peers_notes(report, peers, level) for x in (line, "")),
     ]
     rc = report.get("release_candidate")
     lines += [f"Release candidate (highest CI lower bound, then smallest, then fastest): "
@@ -148,6 +277,13 @@ def markdown(report: dict[str, Any], plots: dict[str, str]) -> str:
             cells = [f"{c['recall']:.3f} [{c['ci_low']:.2f}, {c['ci_high']:.2f}] n={c['n']}"
                      for c in a["per_class"].values()]
             lines.append(f"| `{r['name']}` | {a['macro_f1']:.4f} | " + " | ".join(cells) + " |")
+        for r in _peer_rows(peers):
+            a = r["accuracy"]
+            if "per_class" not in a:
+                continue
+            cells = [f"{c['recall']:.3f} [{c['ci_low']:.2f}, {c['ci_high']:.2f}] n={c['n']}"
+                     for c in a["per_class"].values()]
+            lines.append(f"| {_peer_name(r, peers)} (peer) | {a['macro_f1']:.4f} | " + " | ".join(cells) + " |")
     lines += ["", "## Paired comparisons (exact McNemar on discordant pairs; Wald CI of the paired difference)", "",
               "| Model | vs | n | ref only right | model only right | Δ accuracy | 95% CI | 98% CI | McNemar p |",
               "|---|---|---|---|---|---|---|---|---|"]
@@ -158,6 +294,12 @@ def markdown(report: dict[str, Any], plots: dict[str, str]) -> str:
                 lines.append(f"| `{r['name']}` | {label[3:]} `{t['name']}` | {t['n']} | {t['a_only']} | {t['b_only']} "
                              f"| {t['diff']:+.4f} | [{t['diff_ci95_low']:+.4f}, {t['diff_ci95_high']:+.4f}] | "
                              f"[{t['diff_ci98_low']:+.4f}, {t['diff_ci98_high']:+.4f}] | {t['mcnemar_p']:.3g} |")
+    for r in _peer_rows(peers):
+        t = r.get("vs_ferry")
+        if t:
+            lines.append(f"| `{t['name']}` | peer {_peer_name(r, peers)} | {t['n']} | {t['a_only']} | {t['b_only']} "
+                         f"| {t['diff']:+.4f} | [{t['diff_ci95_low']:+.4f}, {t['diff_ci95_high']:+.4f}] | "
+                         f"[{t['diff_ci98_low']:+.4f}, {t['diff_ci98_high']:+.4f}] | {t['mcnemar_p']:.3g} |")
     lines += ["", "## Gate", ""]
     for r in report["artifacts"]:
         v = r["verdict"]
@@ -177,7 +319,8 @@ def _save(fig, path: Path) -> None:
         fig.savefig(tmp, format="png", dpi=130, bbox_inches="tight")
 
 
-def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: bool) -> None:
+def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: bool,
+             peers: dict[str, Any] | None = None, quoted: tuple[QuotedRow, ...] = ()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -197,6 +340,27 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
                     color="tab:green" if ok else "tab:red", ecolor="0.3", zorder=3)
         ax.annotate(f"{r['name']}\n({r['stage']})", (x, a["accuracy"]), textcoords="offset points", xytext=(8, 4),
                     fontsize=7)
+    first = True
+    for r in _peer_rows(peers):  # measured here: CI error bars, blue squares
+        a = r["accuracy"]
+        face = (r.get("latency") or {}).get("face")
+        if xkey != "size" and not face:
+            continue
+        x = r["size"]["mb"] if xkey == "size" else face["p95_ms"]
+        ax.errorbar([x], [a["accuracy"]], yerr=[[a["accuracy"] - a[f"ci{level}_low"]],
+                                                [a[f"ci{level}_high"] - a["accuracy"]]],
+                    fmt="s", ms=7, capsize=4, color="tab:blue", ecolor="0.3", zorder=3,
+                    label="peer, measured here" if first else None)
+        first = False
+        ax.annotate(f"{_peer_name(r, peers)}\n(peer)", (x, a["accuracy"]), textcoords="offset points", xytext=(8, -14),
+                    fontsize=7, color="tab:blue")
+    first = True
+    for q in quoted:  # quoted: hollow grey diamonds, no error bars
+        ax.plot([q.size_mb], [q.accuracy], "D", ms=8, mfc="none", mec="0.35", mew=1.4, zorder=3,
+                label=f"paper's Table 1 ({QUOTED})" if first else None)
+        first = False
+        ax.annotate(f"{q.name}\n(quoted)", (q.size_mb, q.accuracy), textcoords="offset points", xytext=(-9, -5),
+                    fontsize=7, color="0.35", ha="right", va="top")
     front = sorted((r for r in recs if r.get("pareto")),
                    key=lambda r: r["size"]["mb"] if xkey == "size" else r["latency"]["face"]["p95_ms"])
     if len(front) > 1:
@@ -214,7 +378,9 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
     n = recs[0]["accuracy"]["n"] if recs else 0
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"accuracy (n={n}), {level}% Wilson CI")
-    ax.set_title(f"profile {report['profile']['name']}: ★ Pareto, green pass / red fail", fontsize=10)
+    kinds = " · blue ■ peer" if peers else ""
+    kinds += " · ◇ quoted" if quoted else ""
+    ax.set_title(f"profile {report['profile']['name']}: ★ Pareto, green pass / red fail{kinds}", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="lower right")
     _save(fig, path)
@@ -256,17 +422,46 @@ def confusion_plot(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(report: dict[str, Any], out_dir: str | Path) -> dict[str, Path]:
+def write_report(report: dict[str, Any], out_dir: str | Path,
+                 peers: str | Path | dict[str, Any] | None = None) -> dict[str, Path]:
+    """Write profile.md and the plots; ``peers``: a bench_peers JSON (path or dict) whose rows join Table 1."""
+    peers = load_peers(peers)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     plots = {"accuracy vs size": out_dir / "accuracy_vs_size.png",
              "accuracy vs latency": out_dir / "accuracy_vs_latency.png",
              "confusion matrices": out_dir / "confusion.png"}
-    _scatter(report, "size", "model file size (MB, log scale)", plots["accuracy vs size"], log_x=True)
+    _scatter(report, "size", "model file size (MB, log scale)", plots["accuracy vs size"], log_x=True, peers=peers,
+             quoted=PAPER_TABLE1)
     _scatter(report, "latency", "latency per face, batch 1, p95 (ms, log scale)", plots["accuracy vs latency"],
-             log_x=True)
+             log_x=True, peers=peers)
     confusion_plot(report, plots["confusion matrices"])
     plots = {k: str(v) for k, v in plots.items() if v.exists()}
     md = out_dir / "profile.md"
-    write_bytes_atomic(md, markdown(report, plots).encode())
+    write_bytes_atomic(md, markdown(report, plots, peers).encode())
     return {"markdown": md, **{k: Path(v) for k, v in plots.items()}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Re-render a profile report from its profile.json, optionally with the peers beside it."""
+    ap = argparse.ArgumentParser(prog="ferry-report", description=main.__doc__)
+    ap.add_argument("profile_json", help="profile.json written by python -m profiles.run")
+    ap.add_argument("--peers", metavar="FILE", help="benchmarks/bench_peers.py --json-out file")
+    ap.add_argument("--out", metavar="DIR", help="report folder (default: the folder of profile_json)")
+    args = ap.parse_args(argv)
+    from ferry.config import setup_logging
+
+    setup_logging()
+    try:
+        report = json.loads(Path(args.profile_json).read_text())
+        paths = write_report(report, args.out or Path(args.profile_json).parent, args.peers)
+    except (OSError, ValueError, KeyError) as e:
+        log.error("report: %s: %s", args.profile_json, e)
+        return 2
+    log.info("report: %s", paths["markdown"])
+    print(json.dumps({k: str(v) for k, v in paths.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ferry.config import ConfigError
+from ferry.config import ConfigError, setup_logging
 from ferry.data import resolve_data_dir
 from ferry.io import sha256_file, write_json_atomic
 from models.artifact import RECORD_SUFFIX, Artifact, ArtifactError
@@ -68,7 +68,8 @@ def with_references(arts: list[Artifact], index: list[Artifact]) -> list[Artifac
 
 
 def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Path | None, out_dir: Path,
-                      profile_path: Path | None = None, command: str | None = None) -> dict[str, Any]:
+                      profile_path: Path | None = None, command: str | None = None,
+                      tta: str = "none") -> dict[str, Any]:
     """Measure, pair and gate every artifact; returns the report dict (also written as OUT/profile.json)."""
     from tqdm import tqdm
 
@@ -77,7 +78,7 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
     records = []
     for art in tqdm(arts, desc="profile", unit="artifact", file=sys.stderr):
         try:
-            records.append(meas.measure(art, profile, data_dir, work))
+            records.append(meas.measure(art, profile, data_dir, work, tta))
         except meas.MeasureError as e:  # one broken artifact must not hide the others' figures
             log.error("profile: %s: %s", art.name, e)
             records.append(meas.failed_record(art, str(e)))
@@ -111,6 +112,7 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
         "data": str(data_dir) if data_dir else None,
         "host": meas.host_info(profile.cpu.cores),
         "command": command,
+        "tta": tta,
         "artifacts": records,
         "release_candidate": None if chosen is None else {"name": chosen["name"], "sha256": chosen["sha256"],
                                                           "path": chosen["path"]},
@@ -129,9 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--search", default="artifacts", help="where to find teachers/parents and default artifacts")
     ap.add_argument("--no-references", action="store_true", help="measure only the named artifacts")
     ap.add_argument("--publish", metavar="DIR", help="also copy profile.md and the PNGs to DIR (e.g. docs/bench)")
+    ap.add_argument("--tta", default="none", choices=["none", "flip", "tencrop"],
+                    help="measure every artifact as the robot runs it under this test-time augmentation (accuracy "
+                         "and latency); the release manifest then carries it")
+    ap.add_argument("--peers", metavar="FILE", help="bench_peers.py --json-out file: the peer's rows in the report")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-                        datefmt="%H:%M:%S", stream=sys.stderr)
+    setup_logging()
     try:
         profile = load_profile(args.profile)
         data_dir = resolve_data_dir(args.data)
@@ -153,10 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     import shlex
 
     command = "python -m profiles.run " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
-    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command)
+    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command, args.tta)
     from profiles.report import write_report
 
-    paths = write_report(report, out)
+    paths = write_report(report, out, args.peers)
     if args.publish:
         import shutil
 

@@ -2,7 +2,8 @@
 
 1. Byte-compiles every module of ferry_robot/ with this interpreter (catches 3.9+ syntax).
 2. Imports each of them (catches 3.9+ stdlib APIs and runtime annotations evaluated at import, and any import of
-   torch, onnx or ferry/ training code), and checks that none pulled in torch/onnx/tqdm.
+   torch, onnx or ferry/ training code), and checks that none pulled in torch/onnx/tqdm; reports whether this
+   OpenCV has ``cv2.FaceDetectorYN`` (YuNet, the default detector) and loads the vendored model with it.
 3. Runs the runtime tests (tests/test_robot_*.py) without conftest.py (the training suite's). The ROS tests run
    too when rospy imports (Debian's rospy is pure Python: the nox session adds it with a debian-ros.pth) and skip
    with the reason otherwise; the training-parity test skips (no torch here).
@@ -38,6 +39,16 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 1
     print("robot38: Python {}: {} modules compile and import without torch/onnx".format(
         sys.version.split()[0], len(mods)))
+    import cv2
+    from ferry_robot.detect import YuNetDetector, yunet_support
+
+    reason = yunet_support()
+    if reason is None:
+        YuNetDetector()  # the vendored file loads and matches its pinned sha256
+        print("robot38: OpenCV {} has cv2.FaceDetectorYN: the vendored YuNet loads (default detector)".format(
+            cv2.__version__))
+    else:
+        print("robot38: {}: the runtime falls back to the Haar cascade".format(reason))
     import pytest
 
     tests = sorted(os.path.join(HERE, f) for f in os.listdir(HERE) if f.startswith("test_robot_") and f.endswith(".py"))

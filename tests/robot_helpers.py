@@ -13,11 +13,27 @@ import numpy as np
 import pytest
 
 from ferry_robot.compose import background, fer_dir, load_faces
-from ferry_robot.detect import DetectConfig, FaceDetector, iou
+from ferry_robot.detect import DetectConfig, HaarDetector, iou, yunet_support
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TINY_BUNDLE = os.path.join(HERE, "fixtures", "tiny_bundle")
+GRACE = os.path.join(HERE, "fixtures", "grace_hopper.jpg")  # matplotlib's sample photograph (public domain)
+GRACE_BOX = (183, 120, 170, 213)  # her face in GRACE (YuNet's box, checked by eye: brow to chin, ear to ear)
 NO_FER = "real FER2013 not available: set FER2013_DIR (CI: ../shared/data/fer2013)"
+
+
+def grace() -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(GRACE)
+    assert img is not None and img.shape == (600, 512, 3), GRACE
+    return img
+
+
+def need_yunet() -> None:
+    reason = yunet_support()
+    if reason is not None:
+        pytest.skip(reason)
 
 
 def fer_root() -> str:
@@ -45,7 +61,7 @@ def detectable_face() -> np.ndarray:
     """A FER2013 test crop the Haar cascade finds at every placement in PLACES (deterministic choice)."""
     if "face" in _CACHE:
         return _CACHE["face"]
-    det = FaceDetector(DetectConfig())
+    det = HaarDetector(DetectConfig(detector="haar"))
     for crop, _label, _key in fer_faces():
         ok = True
         for xy, side in PLACES:
@@ -83,3 +99,37 @@ def match(gt: List[Tuple[int, int, int, int]], found: List[Tuple[int, int, int, 
         used_f.add(fi)
         out.append((gi, fi, s))
     return out
+
+
+def make_bundle(root, edit=None, detector: bool = False, model_bytes: bytes = None) -> str:
+    """A copy of the tiny bundle under ``root`` (a folder that must not exist yet), optionally with the vendored
+    YuNet file + licence + a ``detector`` block, other model bytes (size and sha256 fixed up) and ``edit(manifest)``
+    applied last. Returns the folder."""
+    import hashlib
+    import json
+    import shutil
+
+    from ferry_robot.detect import MODELS_DIR, YUNET_FILE, YUNET_SHA256
+
+    root = str(root)
+    shutil.copytree(TINY_BUNDLE, root)
+    mpath = os.path.join(root, "manifest.json")
+    with open(mpath) as f:
+        m = json.load(f)
+    if model_bytes is not None:
+        with open(os.path.join(root, "model.onnx"), "wb") as f:
+            f.write(model_bytes)
+        m["model"].update(sha256=hashlib.sha256(model_bytes).hexdigest(), size_bytes=len(model_bytes))
+    if detector:
+        shutil.copyfile(os.path.join(MODELS_DIR, YUNET_FILE), os.path.join(root, YUNET_FILE))
+        lic = YUNET_FILE.rsplit(".", 1)[0] + ".LICENSE"
+        shutil.copyfile(os.path.join(MODELS_DIR, "LICENSE"), os.path.join(root, lic))
+        m["detector"] = {"name": "yunet", "file": YUNET_FILE, "sha256": YUNET_SHA256,
+                         "size_bytes": os.path.getsize(os.path.join(MODELS_DIR, YUNET_FILE)), "license_file": lic,
+                         "input_width": 320, "score_threshold": 0.6, "nms_threshold": 0.3, "top_k": 50,
+                         "min_size": 48}
+    if edit is not None:
+        edit(m)
+    with open(mpath, "w") as f:
+        json.dump(m, f, indent=2)
+    return root

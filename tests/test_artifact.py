@@ -77,3 +77,27 @@ def test_missing_record_says_what_to_do(tmp_path: Path) -> None:
     (tmp_path / "x.onnx").write_bytes(b"1")
     with pytest.raises(ArtifactError, match="no artifact record"):
         Artifact.load(tmp_path / "x.onnx")
+
+
+def test_labels_are_part_of_the_record(tmp_path: Path) -> None:
+    from ferry_robot import LABELS
+
+    root = _make(tmp_path, "teacher.bin")
+    assert root.labels == list(LABELS)  # FER2013's canonical order by default
+    f = tmp_path / "custom.bin"
+    f.write_bytes(b"x")
+    custom = Artifact.create(name="custom", stage="teacher", path=f, config={}, preprocessing={},
+                             labels=["pos", "neg"])
+    custom.save()
+    child = _make(tmp_path, "child.bin", parent=custom)
+    assert child.labels == ["pos", "neg"]  # a stage that keeps the head keeps its classes
+    child.save()
+    assert Artifact.load(tmp_path / "child.bin").labels == ["pos", "neg"]
+    # a record written before labels existed loads with the canonical order
+    rec = record_path_for(tmp_path / "child.bin")
+    d = json.loads(rec.read_text())
+    del d["labels"]
+    rec.write_text(json.dumps(d))
+    assert Artifact.load(tmp_path / "child.bin").labels == list(LABELS)
+    with pytest.raises(ArtifactError, match="labels must be"):
+        Artifact.create(name="bad", stage="teacher", path=f, config={}, preprocessing={}, labels=["a", "a"])

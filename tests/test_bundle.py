@@ -141,3 +141,71 @@ def test_release_refuses_failing_and_unknown(bundles, profiled, tmp_path):
         r["verdict"] = {"verdict": "fail", "summary": "fail: x"}
     with pytest.raises(ReleaseError, match="no artifact passed"):
         choose(rep)
+
+
+# ------------------------------------------------------------------------ detector, TTA, the load check at bundle time
+def _chosen(bundles, which="fixture_student_int8"):
+    from export.release import choose
+    from models.artifact import Artifact
+
+    report = json.loads(bundles["report"].read_text())
+    chosen = choose(report, which)
+    return Artifact.load(chosen["path"]), chosen, report
+
+
+def test_bundle_names_and_carries_its_detector(bundles):
+    from ferry_robot.bundle import load_bundle
+    from ferry_robot.detect import YUNET_FILE, YUNET_SHA256
+    from ferry_robot.pipeline import Pipeline
+
+    b = bundles["int8"]
+    m = json.loads((b / "manifest.json").read_text())
+    d = m["detector"]
+    assert d["name"] == "yunet" and d["file"] == YUNET_FILE and d["sha256"] == YUNET_SHA256
+    assert d["size_bytes"] == (b / YUNET_FILE).stat().st_size == 232589
+    assert d["input_width"] == 320 and d["score_threshold"] == 0.6 and d["nms_threshold"] == 0.3
+    assert "Apache License" in (b / d["license_file"]).read_text()
+    assert m["tta"] == {"mode": "none", "merge": "mean of the logits over the views"}
+    rb = load_bundle(str(b))
+    assert rb.files == ["model.onnx", YUNET_FILE, d["license_file"], "manifest.json"]
+    pipe = Pipeline.from_bundle(rb)
+    assert pipe.detector.name == "yunet" and pipe.detector.path == str(b / YUNET_FILE)
+
+
+def test_writer_records_the_robot_tta(bundles, tmp_path):
+    from export.bundle import write_bundle
+    from ferry_robot.bundle import BundleError, load_bundle
+    from ferry_robot.classifier import Classifier
+
+    art, chosen, report = _chosen(bundles)
+    out = write_bundle(art, chosen, report, tmp_path / "flip", tta="flip")
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["tta"] == {"mode": "flip", "merge": "mean of the logits over the views"}
+    assert Classifier.from_bundle(load_bundle(str(out))).tta == "flip"
+    with pytest.raises(BundleError, match="tta must be one of"):
+        write_bundle(art, chosen, report, tmp_path / "bad", tta="mirror")
+    assert not (tmp_path / "bad").exists()
+
+
+def test_writer_refuses_a_model_file_that_is_not_a_bare_name(bundles, monkeypatch):
+    import export.bundle as eb
+    from ferry_robot.bundle import BundleError
+
+    art, chosen, report = _chosen(bundles)
+    for bad in ("../model.onnx", "weights/model.onnx", "/tmp/model.onnx"):
+        monkeypatch.setattr(eb, "MODEL_FILE", bad)
+        with pytest.raises(BundleError, match="bare file name"):
+            eb.manifest_for(art, chosen, report, art.path)
+
+
+def test_writer_refuses_a_manifest_the_model_does_not_match(bundles, tmp_path):
+    """Labels that disagree with the model's outputs: the robot's classifier check fails at bundle time, so no
+    bundle is written (and no temp folder is left)."""
+    from export.bundle import write_bundle
+    from ferry_robot.bundle import BundleError
+
+    art, chosen, report = _chosen(bundles)
+    chosen = dict(chosen, labels=list(chosen["labels"])[:6])
+    with pytest.raises(BundleError, match="could not load this bundle.*7 scores per face, the manifest has 6 labels"):
+        write_bundle(art, chosen, report, tmp_path / "mismatch")
+    assert os.listdir(tmp_path) == []

@@ -35,11 +35,14 @@ def test_overrides_and_shipped_recipes_parse() -> None:
     root = Path(__file__).resolve().parents[1] / "recipes"
     r = load_recipe(root / "default.toml")
     assert isinstance(r, Recipe) and r.distill.student.arch == "fer_vgg"
+    from optimize.distill import DistillConfig
     from optimize.prune import PruneConfig
 
-    for f in root.glob("*.toml"):
+    for f in root.glob("*.toml"):  # each stage's own recipes by prefix, the pipeline's recipes otherwise
         if f.name.startswith("teacher"):
             cfgio.load_toml(TeacherConfig, f)
+        elif f.name.startswith("student"):
+            cfgio.load_toml(DistillConfig, f)
         elif f.name.startswith("prune"):
             cfgio.load_toml(PruneConfig, f)
         else:
@@ -53,3 +56,54 @@ def test_partial_nested_table_keeps_the_parents_defaults() -> None:
     cfg = cfgio.from_dict(DistillConfig, {"student": {"mean": 0.4}})
     assert cfg.student.mean == 0.4
     assert cfg.student.model_kwargs == default.student.model_kwargs  # not ModelConfig's own empty default
+
+
+# ------------------------------------------------------------------------ reading files
+@pytest.mark.parametrize("make, fragment", [
+    (lambda d: d / "nope.toml", "nope.toml: no such file"),
+    (lambda d: d, "is a folder, expected a TOML file"),
+    (lambda d: _write(d / "bad.toml", "[loop\nepochs = 3\n"), "bad.toml: invalid TOML"),
+    (lambda d: _write(d / "bin.toml", b"\xff\xfe\x00"), "bin.toml: not UTF-8 text"),
+], ids=["missing", "folder", "invalid", "binary"])
+def test_read_toml_errors_name_the_file_in_one_line(tmp_path: Path, make, fragment) -> None:
+    with pytest.raises(cfgio.ConfigError, match=fragment) as e:
+        cfgio.read_toml(make(tmp_path))
+    assert "\n" not in str(e.value) and e.value.__cause__ is None  # one line, no chained decoder traceback
+
+
+def _write(path: Path, content: str | bytes) -> Path:
+    (path.write_bytes if isinstance(content, bytes) else path.write_text)(content)
+    return path
+
+
+# ------------------------------------------------------------------------ the recipe's stage tables
+@pytest.mark.parametrize("toml, fragment", [
+    ('[prune]\nratio = "half"\n', r"prune\.ratio: expected a number"),
+    ("[prune]\nratoi = 0.3\n", r"prune: unknown key\(s\) \['ratoi'\]"),
+    ("[prune]\nratio = 1.5\n", "ratio must be in"),
+    ("[prune.loop]\nepochz = 1\n", r"prune\.loop: unknown key\(s\) \['epochz'\]"),
+    ("[export]\nopset = 13\n", "opset must be >= 17"),
+    ("[export]\nparity_n = 1.5\n", r"export\.parity_n: expected an integer"),
+    ("[quantize]\ncalib_nn = 3\n", r"quantize: unknown key\(s\) \['calib_nn'\]"),
+    ('[quantize]\ntarget = "sse2"\n', "target must be 'host' or one of"),
+    ('[quantize]\nper_channel = "yes"\n', r"quantize\.per_channel: expected true/false"),
+    ('stages = ["distill", "bake"]\n', "unknown stage"),
+    ("[distill]\ntemperature = 0\n", "temperature must be > 0"),
+], ids=["ratio-half", "prune-typo", "ratio-range", "prune-loop-typo", "opset", "parity_n-float", "quantize-typo",
+        "target", "per_channel-str", "stage", "distill-T"])
+def test_recipe_stage_tables_are_checked_when_it_loads(tmp_path: Path, toml: str, fragment: str) -> None:
+    f = _write(tmp_path / "recipe.toml", toml)
+    with pytest.raises(cfgio.ConfigError, match=fragment) as e:
+        load_recipe(f)
+    assert str(f) in str(e.value)  # the error names the file
+
+
+def test_recipe_stage_tables_are_typed() -> None:
+    from export.onnx_export import ExportConfig
+    from export.quantize import QuantizeConfig
+    from optimize.prune import PruneConfig
+
+    r = load_recipe(Path(__file__).resolve().parents[1] / "recipes" / "default.toml", ["prune.ratio=0.25"])
+    assert isinstance(r.prune, PruneConfig) and r.prune.ratio == 0.25 and r.prune.steps == 1
+    assert isinstance(r.export, ExportConfig) and r.export.parity_n == 128
+    assert isinstance(r.quantize, QuantizeConfig) and r.quantize.fallback_k == 1

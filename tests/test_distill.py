@@ -68,6 +68,23 @@ def test_cached_logits_equal_the_teachers_on_the_same_augmented_input(tmp_path: 
     assert again.root == cache.root
 
 
+def test_flip_tta_cache_is_the_mean_over_the_augmented_face_and_its_mirror(tmp_path: Path) -> None:
+    t = _teacher(tmp_path)
+    x = _images(12)
+    plain = LogitCache.build([t], x, "d", augment.AugConfig(), 0, 1, tmp_path / "c")
+    flip = LogitCache.build([t], x, "d", augment.AugConfig(), 0, 1, tmp_path / "c", tta="flip")
+    assert flip.root != plain.root and flip.meta["teacher_tta"] == "flip" and "teacher_tta" not in plain.meta
+    model, card = checkpoint.load_model(t.path)
+    pre = Preprocess.from_dict(card["preprocessing"])
+    p = flip.params(0)
+    with torch.no_grad():
+        aug = augment.apply(torch.from_numpy(x), p).numpy()[:, 0]  # augmented pixels (N, 48, 48)
+        mirrored = np.ascontiguousarray(aug[:, :, ::-1])
+        hand = 0.5 * (model(torch.from_numpy(pre.normalize(aug))) + model(torch.from_numpy(pre.normalize(mirrored))))
+    torch.testing.assert_close(flip.logits(0), hand, rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(flip.logits(0), plain.logits(0))
+
+
 def test_ensemble_cache_is_the_mean_of_its_teachers(tmp_path: Path) -> None:
     a, b = _teacher(tmp_path, "a", 0), _teacher(tmp_path, "b", 1)
     x = _images(8)

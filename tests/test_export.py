@@ -13,7 +13,7 @@ from onnx import numpy_helper
 from ferry_robot import LABELS
 from export import onnx_export as E
 from models.artifact import Artifact
-from optimize.prune import load_pruned
+from models.checkpoint import load_model
 from compress_helpers import PRE, faces, tiny_artifact
 
 
@@ -68,7 +68,7 @@ def test_parity_fails_loudly_on_a_corrupted_weight(exported, src, crops, tmp_pat
     init.CopyFrom(numpy_helper.from_array(w, init.name))
     bad = tmp_path / "corrupt.onnx"
     onnx.save(m, str(bad))
-    model, _ = load_pruned(src.path)
+    model, _ = load_model(src.path)
     with pytest.raises(E.ParityError) as e:
         E.check_parity(model, bad, PRE(list(crops)))
     msg = str(e.value)

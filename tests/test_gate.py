@@ -181,3 +181,31 @@ def test_broken_artifact_fails_alone(tmp_path, chain, fer_dir):
     v = by["broken"]["verdict"]
     assert v["verdict"] == "fail" and v["violations"][0]["check"] == "measurement"
     assert "broken" in (out / "profile.md").read_text()
+
+
+def test_profile_under_flip_tta_measures_what_the_robot_runs(tmp_path, chain, fer_dir):
+    """--tta flip: accuracy is the flip-averaged prediction (as ferry.evaluate computes it), the record and the
+    released manifest say so, and the robot's reader gets the same mode."""
+    import numpy as np
+
+    from export import release
+    from ferry.data import load_folder
+    from ferry.evaluate import load_predictor, predict
+    from ferry_robot.bundle import load_bundle
+
+    prof = write_profile(tmp_path / "fast.toml")
+    out = tmp_path / "out"
+    rc = run.main([str(chain["student"].path), "--profile", str(prof), "--data", str(fer_dir), "--search",
+                   str(chain["teacher"].path.parent), "--out", str(out), "--tta", "flip"])
+    assert rc == 0
+    rep = json.loads((out / "profile.json").read_text())
+    assert rep["tta"] == "flip"
+    rec = next(r for r in rep["artifacts"] if r["name"] == "fixture_student")
+    assert rec["tta"] == "flip" and rec["accuracy"]["tta"] == "flip"
+    d = load_folder(fer_dir, subdirs=("test",), progress=False)
+    want = float((predict(load_predictor(chain["student"].path), d.images, "flip").argmax(1) == d.labels).mean())
+    assert rec["accuracy"]["accuracy"] == want
+    preds = np.load(rec["preds"])
+    assert preds["y_pred"].shape == (len(d),)
+    bundle = release.release(out / "profile.json", tmp_path / "bundle", which="fixture_student")
+    assert load_bundle(str(bundle)).tta == "flip"

@@ -77,12 +77,36 @@ def test_pickled_checkpoint_with_code_is_refused(tmp_path: Path) -> None:
 
 
 def test_pretrained_head_is_replaced(tmp_path: Path) -> None:
-    from optimize.teacher import load_pretrained
+    from models.pretrained import load_pretrained
 
     src = registry.build("fer_vgg", num_classes=10, widths=(8, 16), depth=1)
     f = tmp_path / "pre.pth"
     torch.save(src.state_dict(), f)
     dst = registry.build("fer_vgg", widths=(8, 16), depth=1)
-    skipped = load_pretrained(dst, str(f))
-    assert skipped == ["head.bias", "head.weight"]
+    record = load_pretrained(dst, str(f), "fer_vgg")
+    assert record["reinitialised"] == ["head.bias", "head.weight"]
     torch.testing.assert_close(dst.features[0][0].weight, src.features[0][0].weight)
+
+
+@pytest.mark.parametrize("name", registry.available())
+def test_every_spec_states_a_valid_preprocessing_contract(name: str) -> None:
+    from ferry_robot.preprocess import Preprocess
+
+    s = registry.spec(name)
+    c = 1 if s.color == "gray" else 3
+    pre = Preprocess(size=(s.input_size, s.input_size), color=s.color, interpolation=s.interpolation,
+                     mean=(s.mean,) * c, std=(s.std,) * c)
+    assert pre.channels == c
+    if not name.startswith("tf_efficientnet_lite"):  # what every arch used before specs carried mean/std/resize
+        assert (s.mean, s.std, s.interpolation) == (0.5, 0.25, "area")
+
+
+def test_efficientnet_lite_follows_timms_pretrained_cfg() -> None:
+    for i, size in enumerate((96, 104, 112)):
+        s = registry.spec(f"tf_efficientnet_lite{i}.fer2013")
+        assert (s.color, s.mean, s.std, s.interpolation, s.input_size) == ("gray3", 0.5, 0.5, "cubic", size)
+        assert s.int8_friendly and f"efficientnet-lite{i}" in s.notes
+        assert f"tf_efficientnet_lite{i}" in registry.available("teacher")
+        assert f"tf_efficientnet_lite{i}" in registry.available("student")
+    m = registry.build("tf_efficientnet_lite0")
+    assert m.bn1.eps == 1e-3 and m.conv_stem.weight.shape == (32, 3, 3, 3)  # the TF port: BN eps 1e-3, gray3 stem

@@ -6,8 +6,8 @@ import onnx
 import pytest
 
 from ferry import config as cfgio
-from ferry import synthetic
-from ferry.pipeline import Recipe, run
+from ferry import pipeline, synthetic
+from ferry.pipeline import Recipe, run, stage_configs
 from models.artifact import Artifact
 
 
@@ -45,3 +45,50 @@ def test_recipe_chains_every_stage_with_lineage(tmp_path: Path) -> None:
 def test_unknown_stage_is_refused() -> None:
     with pytest.raises(cfgio.ConfigError, match="unknown stage"):
         cfgio.from_dict(Recipe, {"stages": ["distill", "bake"]})
+
+
+def test_later_stages_inherit_the_recipes_data_and_cache_epochs() -> None:
+    r = cfgio.from_dict(Recipe, {"distill": {"cache_epochs": 3, "loop": {"epochs": 7}}})
+    p, e, q = stage_configs(r, "/data/fer2013")
+    assert p.data.source == e.parity_source == q.calib_source == "/data/fer2013"
+    assert p.cache_epochs == 3  # the distill cache's epochs, so prune reuses its teacher logits
+    assert stage_configs(cfgio.from_dict(Recipe, {"distill": {"loop": {"epochs": 7}}}), "d")[0].cache_epochs == 7
+    own = cfgio.from_dict(Recipe, {"prune": {"cache_epochs": 2, "data": {"source": "/p"}},
+                                   "export": {"parity_source": "/e"}, "quantize": {"calib_source": "/q"}})
+    p, e, q = stage_configs(own, "/data")
+    assert (p.cache_epochs, p.data.source, e.parity_source, q.calib_source) == (2, "/p", "/e", "/q")
+    assert own.prune.ratio == p.ratio and own.quantize.calib_n == q.calib_n  # nothing else changes
+
+
+def _bad_recipe_cases():
+    # (name, recipe TOML or None for a missing file, extra argv, message fragment); every one exits 2 untrained
+    return [
+        ("missing recipe", None, [], "no such file"),
+        ("invalid TOML", "[distill\n", [], "invalid TOML"),
+        ("ratio half", '[prune]\nratio = "half"\n', [], "prune.ratio: expected a number"),
+        ("quantize typo", "[quantize]\ncalib_nn = 3\n", [], "unknown key(s) ['calib_nn']"),
+        ("export bad value", "[export]\nopset = 11\n", [], "opset must be >= 17"),
+        ("unknown stage", 'stages = ["bake"]\n', [], "unknown stage"),
+        ("override without =", "", ["--set", "distill.loop"], "must look like key=value"),
+        ("override typo", "", ["--set", "prune.ratoi=0.3"], "unknown key(s) ['ratoi']"),
+        ("missing --data", "", ["--data", "{tmp}/no-such-fer2013"], "does not exist"),
+        ("broken teacher record", 'teacher_checkpoint = "{tmp}/t.safetensors"\n', [], "no artifact record"),
+    ]
+
+
+@pytest.mark.parametrize("name, toml, argv, fragment", _bad_recipe_cases(), ids=[c[0] for c in _bad_recipe_cases()])
+def test_main_reports_bad_input_in_one_line_before_training(tmp_path: Path, monkeypatch, caplog, capsys,
+                                                            name, toml, argv, fragment) -> None:
+    def never(*a, **kw):
+        raise AssertionError("a bad recipe must be refused before any stage runs")
+
+    monkeypatch.setattr(pipeline, "run", never)
+    (tmp_path / "t.safetensors").write_bytes(b"not a checkpoint")  # exists, but has no .artifact.json
+    recipe = tmp_path / "recipe.toml"
+    if toml is not None:
+        recipe.write_text(toml.format(tmp=tmp_path))
+    args = ["--recipe", str(recipe)] + [a.format(tmp=tmp_path) for a in argv]
+    assert pipeline.main(args) == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and fragment in errors[0] and "\n" not in errors[0], errors
+    assert capsys.readouterr().out == ""

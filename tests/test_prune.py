@@ -1,5 +1,6 @@
 """Prune stage: DepGraph pruning shrinks the model, the classifier keeps 7 outputs, KD recovery runs through the
-distill stage's logit cache, and the result reloads without pickles by replaying its pruning history."""
+distill stage's logit cache, and the result reloads without pickles through models.checkpoint, which replays its
+pruning history (models/ never imports optimize/)."""
 
 from __future__ import annotations
 
@@ -71,7 +72,7 @@ def test_prune_kd_shrinks_reloads_and_resumes(tmp_path, data, src):
     with safe_open(str(art.path), framework="pt") as f:
         card = json.loads(f.metadata()[checkpoint.CARD_KEY])
     assert card["pruning"]["history"] and card["pruning"]["widths"] == widths
-    model, _ = P.load_pruned(art.path)
+    model, _ = checkpoint.load_model(art.path)
     assert registry.count_params(model) == m["params"]
     x = torch.from_numpy(PRE.normalize(data.test_x[:5]))
     with torch.no_grad():
@@ -93,8 +94,9 @@ def test_prune_taylor_without_recovery(tmp_path, data, src):
     art = P.prune(src, _cfg(importance="taylor", steps=1, recovery_epochs=0), tmp_path / "out", prepared=data)
     assert art.metrics["widths"]["features.0.0"] == 8
     assert art.metrics["kd_teacher"] is None
-    model, card = P.load_pruned(art.path)
-    assert card["pruning"]["format"] == P.PRUNING_FORMAT
+    model, card = checkpoint.load_model(art.path)
+    assert card["pruning"]["format"] == checkpoint.PRUNING_FORMAT
+    assert card["pruning"]["widths"] == checkpoint.layer_widths(model) == art.metrics["widths"]
 
 
 def test_replay_refuses_a_changed_architecture(tmp_path, data, src):
@@ -102,12 +104,27 @@ def test_replay_refuses_a_changed_architecture(tmp_path, data, src):
     card = checkpoint.read_card(art.path)
     card["pruning"]["widths"]["features.0.0"] = 12  # a record that no longer matches what the replay gives
     model = checkpoint.build_from_card(card)
-    with pytest.raises(P.PruneError, match="features.0.0"):
-        P._replay(model, card["pruning"], "test")
+    with pytest.raises(checkpoint.CheckpointError, match="features.0.0"):
+        checkpoint.replay_pruning(model, card["pruning"], "test")
+    with pytest.raises(checkpoint.CheckpointError, match="pruning record format"):
+        checkpoint.replay_pruning(checkpoint.build_from_card(card), {**card["pruning"], "format": "x"}, "test")
 
 
-def test_load_pruned_reads_unpruned_checkpoints(tmp_path):
+def test_pruned_weights_that_do_not_fit_are_a_checkpoint_error(tmp_path, data, src):
+    from safetensors.torch import save_file
+
+    art = P.prune(src, _cfg(steps=1, recovery_epochs=0), tmp_path / "out", prepared=data)
+    card = checkpoint.read_card(art.path)
+    state = checkpoint.load_state(art.path)
+    state["features.0.0.weight"] = torch.zeros(3, 1, 3, 3)  # not the replayed width
+    bad = tmp_path / "bad.safetensors"
+    save_file(state, str(bad), metadata={checkpoint.CARD_KEY: json.dumps(card)})
+    with pytest.raises(checkpoint.CheckpointError, match="do not fit the replayed pruned fer_vgg"):
+        checkpoint.load_model(bad)
+
+
+def test_load_model_reads_unpruned_checkpoints(tmp_path):
     src = tiny_artifact(tmp_path, widths=(8, 16), depth=1, steps=1)
-    model, card = P.load_pruned(src.path)
+    model, card = checkpoint.load_model(src.path)
     assert "pruning" not in card and registry.count_params(model) == src.metrics["params"]
     assert np.isfinite(model(torch.zeros(1, 1, 48, 48)).detach().numpy()).all()

@@ -127,6 +127,9 @@ def test_params_and_main_face() -> None:
     given = {"~image_topic": "/cam", "~threads": "1", "~torso_enabled": "false"}
     cfg = NodeConfig.from_params(lambda k, d: given.get(k, d))
     assert (cfg.image_topic, cfg.threads, cfg.torso_enabled, cfg.annotated_topic) == ("/cam", 1, False, "/imagesBack")
+    assert (cfg.detector, cfg.detect_width, cfg.align) == ("yunet", -1, False)  # the bundle's YuNet, no alignment
+    cfg = NodeConfig.from_params(lambda k, d: {"~detector": "haar", "~align": "true", "~detect_width": "640"}.get(k, d))
+    assert (cfg.detector, cfg.detect_width, cfg.align) == ("haar", 640, True)
     with pytest.raises(ValueError, match="threads"):
         NodeConfig.from_params(lambda k, d: "many" if k == "~threads" else d)
     small = SimpleNamespace(box=(0, 0, 40, 40), track_id=1)

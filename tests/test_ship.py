@@ -1,10 +1,15 @@
-"""Shipping: to a local folder and over a real sshd on loopback (keys generated here, host key checked through a
-known_hosts file — never StrictHostKeyChecking=no), including a kill mid-transfer, a checksum mismatch on the
-receiving side and a wrong host key, each leaving the previous release current."""
+"""Shipping: to a local folder, through stand-in ssh/scp commands, and over a real sshd on loopback (keys generated
+here, host key checked through a known_hosts file — never StrictHostKeyChecking=no), including a kill mid-transfer,
+a checksum mismatch on the receiving side, a release the robot's reader refuses, a corrupted previous release at
+rollback and a wrong host key, each leaving the previous release current; and the CLI's bad inputs as a table."""
 
+import errno
 import getpass
+import hashlib
 import json
+import logging
 import os
+import shlex
 import shutil
 import signal
 import socket
@@ -16,11 +21,13 @@ from pathlib import Path
 import pytest
 
 from export import ship as shipmod
-from export.ship import ShipConfig, ShipError, rollback, ship, status
+from export.ship import ShipConfig, ShipError, ShipInputError, rollback, ship, status
 from ferry_robot.bundle import load_bundle
 
 REPO = Path(__file__).resolve().parents[1]
 SSHD = Path("/usr/sbin/sshd")
+# the robot's Python for the loopback "robots": this interpreter with this checkout's ferry_robot
+ROBOT_PY = shlex.join(["env", f"PYTHONPATH={REPO}", sys.executable])
 
 
 def make_bundle(root: Path, name: str, payload: bytes) -> Path:
@@ -49,12 +56,29 @@ def current_name(dest: Path) -> str:
     return load_bundle(str(dest / "current")).name
 
 
+def links(dest: Path) -> tuple[str | None, str | None]:
+    """(current, previous) symlink targets at dest."""
+    return tuple(os.readlink(dest / n) if os.path.islink(dest / n) else None for n in ("current", "previous"))
+
+
+def rewrite_sums(release: Path) -> None:
+    """Recompute SHA256SUMS so a tampered release passes its checksums (only the robot's reader can catch it)."""
+    (release / "SHA256SUMS").write_text("".join(f"{hashlib.sha256((release / n).read_bytes()).hexdigest()}  {n}\n"
+                                                for n in ("model.onnx", "manifest.json")))
+
+
+def break_manifest(release: Path) -> None:
+    m = json.loads((release / "manifest.json").read_text())
+    m["format"] = "ferry.release/0"
+    (release / "manifest.json").write_text(json.dumps(m))
+
+
 # ------------------------------------------------------------------------ local
 def test_local_ship_flip_keep_rollback(tmp_path, two_bundles):
     b1, b2 = two_bundles
     dest = tmp_path / "robot"
-    s1 = ship(b1, str(dest))
-    assert current_name(dest) == "fer-one" and s1["previous"] is None
+    s1 = ship(b1, str(dest), create=True)
+    assert current_name(dest) == "fer-one" and s1["previous"] is None and s1["created"]
     s2 = ship(b2, str(dest))
     assert current_name(dest) == "fer-two"
     assert s2["previous"] == f"releases/{s1['release']}" and sorted(s2["releases"]) == sorted([s1["release"],
@@ -74,7 +98,7 @@ def test_local_ship_flip_keep_rollback(tmp_path, two_bundles):
 def test_local_checksum_mismatch_keeps_previous(tmp_path, two_bundles, monkeypatch):
     b1, b2 = two_bundles
     dest = tmp_path / "robot"
-    first = ship(b1, str(dest))
+    first = ship(b1, str(dest), create=True)
     real = shipmod._upload
 
     def corrupting(target, cfg, files, staging):
@@ -90,16 +114,151 @@ def test_local_checksum_mismatch_keeps_previous(tmp_path, two_bundles, monkeypat
     assert not any((dest / ".staging").iterdir())
 
 
+def test_local_release_refused_by_the_robots_reader_keeps_previous(tmp_path, two_bundles, monkeypatch):
+    """Staged files that pass their checksums but that the runtime's reader refuses never become current."""
+    b1, b2 = two_bundles
+    dest = tmp_path / "robot"
+    first = ship(b1, str(dest), create=True)
+    real = shipmod._upload
+
+    def bad_manifest(target, cfg, files, staging):
+        real(target, cfg, files, staging)
+        st = Path(target.path) / ".staging" / staging
+        break_manifest(st)
+        rewrite_sums(st)
+
+    monkeypatch.setattr(shipmod, "_upload", bad_manifest)
+    with pytest.raises(ShipError, match=r"robot's bundle reader refuses.*ferry\.release/0.*current release unchanged"):
+        ship(b2, str(dest))
+    assert current_name(dest) == "fer-one" and links(dest) == (f"releases/{first['release']}", None)
+    assert sorted(os.listdir(dest / "releases")) == [first["release"]]
+    assert not any((dest / ".staging").iterdir())
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("model_bytes", "fails its checksums"),
+    ("no_sums", "no SHA256SUMS"),
+    ("manifest_sums_rewritten", "does not load with the robot's bundle reader"),
+    ("model_missing", "fails its checksums"),
+    ("release_deleted", "is missing"),
+])
+def test_rollback_refuses_a_broken_previous_release(tmp_path, two_bundles, damage, message):
+    b1, b2 = two_bundles
+    dest = tmp_path / "robot"
+    ship(b1, str(dest), create=True)
+    ship(b2, str(dest))
+    before = links(dest)
+    prev = dest / before[1]
+    if damage == "model_bytes":
+        with open(prev / "model.onnx", "r+b") as f:
+            f.write(b"X")
+    elif damage == "no_sums":
+        (prev / "SHA256SUMS").unlink()
+    elif damage == "manifest_sums_rewritten":
+        break_manifest(prev)
+        rewrite_sums(prev)
+    elif damage == "model_missing":
+        (prev / "model.onnx").unlink()
+    else:
+        shutil.rmtree(prev)
+    with pytest.raises(ShipError, match=message) as e:
+        rollback(str(dest))
+    assert "current release unchanged" in str(e.value) and "\n" not in str(e.value)
+    assert links(dest) == before and current_name(dest) == "fer-two"
+
+
+def test_rollback_to_a_good_previous_release_is_verified_and_flips(tmp_path, two_bundles, monkeypatch):
+    b1, b2 = two_bundles
+    dest = tmp_path / "robot"
+    s1 = ship(b1, str(dest), create=True)
+    s2 = ship(b2, str(dest))
+    r = rollback(str(dest))
+    assert links(dest) == (f"releases/{s1['release']}", f"releases/{s2['release']}") == (r["current"], r["previous"])
+
+
+def test_missing_destination_needs_create(tmp_path, two_bundles):
+    b1, _ = two_bundles
+    dest = tmp_path / "robto"  # a typo of an existing robot folder must not become a new one
+    with pytest.raises(ShipInputError, match=r"robto does not exist; check the path, or pass --create"):
+        ship(b1, str(dest))
+    assert not dest.exists()
+    (tmp_path / "a-file").write_text("x")
+    with pytest.raises(ShipInputError, match="exists and is not a folder"):
+        ship(b1, str(tmp_path / "a-file"), create=True)
+    state = ship(b1, str(dest), create=True)
+    assert state["created"] and current_name(dest) == "fer-one"
+    assert "created" not in ship(b1, str(dest))  # an existing folder is used as it is
+
+
+def test_local_upload_oserror_is_one_line_and_leaves_no_staging(tmp_path, two_bundles, monkeypatch):
+    b1, b2 = two_bundles
+    dest = tmp_path / "robot"
+    first = ship(b1, str(dest), create=True)
+    real_copy = shutil.copyfile
+    copied = []
+
+    def disk_full(src, dst, *a, **kw):
+        if copied:  # the first file lands, the second hits a full disk
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+        copied.append(dst)
+        return real_copy(src, dst, *a, **kw)
+
+    monkeypatch.setattr(shipmod.shutil, "copyfile", disk_full)
+    with pytest.raises(ShipError, match="upload failed \\(No space left on device") as e:
+        ship(b2, str(dest))
+    assert "\n" not in str(e.value) and "current release is unchanged" in str(e.value)
+    assert copied and not any((dest / ".staging").iterdir())  # the half upload is gone
+    assert links(dest) == (f"releases/{first['release']}", None)
+
+
+@pytest.mark.parametrize("file, message", [
+    ("weights/model.onnx", "bare file name"),  # the runtime's reader refuses it here already
+    ("SHA256SUMS", "collides"),
+])
+def test_refuses_a_manifest_whose_model_is_not_a_bare_name(tmp_path, file, message):
+    b = make_bundle(tmp_path / "b", "fer-sub", b"sub" * 100)
+    target = b / file
+    target.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(b / "model.onnx", target)
+    m = json.loads((b / "manifest.json").read_text())
+    m["model"]["file"] = file
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ShipInputError, match=message):
+        ship(b, str(tmp_path / "robot"), create=True)
+    assert not (tmp_path / "robot").exists()
+
+
+def test_ships_every_file_the_manifest_names(tmp_path):
+    """A bundle with its face detector (and licence): the release holds them all and the robot's reader accepts it."""
+    b = make_bundle(tmp_path / "b", "fer-det", b"det" * 100)
+    det = b"yunet" * 200
+    (b / "yunet.onnx").write_bytes(det)
+    (b / "yunet.LICENSE").write_text("MIT\n")
+    m = json.loads((b / "manifest.json").read_text())
+    m["detector"] = {"name": "yunet", "file": "yunet.onnx", "sha256": hashlib.sha256(det).hexdigest(),
+                     "size_bytes": len(det), "license_file": "yunet.LICENSE", "input_width": 640,
+                     "score_threshold": 0.6, "nms_threshold": 0.3}
+    (b / "manifest.json").write_text(json.dumps(m))
+    dest = tmp_path / "robot"
+    state = ship(b, str(dest), create=True)
+    release = dest / "releases" / state["release"]
+    assert sorted(os.listdir(release)) == ["SHA256SUMS", "manifest.json", "model.onnx", "yunet.LICENSE",
+                                           "yunet.onnx"]
+    got = load_bundle(str(dest / "current"))
+    assert Path(got.detector_path).read_bytes() == det
+    assert "yunet.onnx" in (release / "SHA256SUMS").read_text()
+
+
 def test_refuses_invalid_bundle(tmp_path, two_bundles):
     b1, _ = two_bundles
     (b1 / "model.onnx").write_bytes(b"changed")
-    with pytest.raises(ShipError, match="invalid bundle"):
-        ship(b1, str(tmp_path / "robot"))
+    with pytest.raises(ShipInputError, match="invalid bundle"):
+        ship(b1, str(tmp_path / "robot"), create=True)
     assert not (tmp_path / "robot").exists()
 
 
 def test_rollback_without_previous(tmp_path, two_bundles):
-    ship(two_bundles[0], str(tmp_path / "robot"))
+    ship(two_bundles[0], str(tmp_path / "robot"), create=True)
     with pytest.raises(ShipError, match="no previous release"):
         rollback(str(tmp_path / "robot"))
 
@@ -108,8 +267,161 @@ def test_target_parse():
     assert shipmod.Target.parse("pal@tiago-1:ferry") == shipmod.Target("pal@tiago-1", "ferry")
     assert shipmod.Target.parse("robot:/opt/ferry").host == "robot"
     assert shipmod.Target.parse("/tmp/x:y").host is None  # a slash before the colon: local
-    with pytest.raises(ShipError, match="after the colon"):
+    assert shipmod.Target.parse("robot:-x").path == "./-x"  # a remote path is never read as an option
+    with pytest.raises(ShipInputError, match="after the colon"):
         shipmod.Target.parse("robot:")
+    for host in ("-oProxyCommand=id", "-F.evil", "-p22", "--"):
+        with pytest.raises(ShipInputError, match="starts with '-'"):
+            shipmod.Target.parse(f"{host}:ferry")
+
+
+def test_a_dash_host_never_reaches_ssh(tmp_path, two_bundles, monkeypatch):
+    def no_subprocess(*a, **kw):
+        raise AssertionError(f"subprocess called: {a}")
+
+    monkeypatch.setattr(shipmod.subprocess, "run", no_subprocess)
+    for call in (lambda: ship(two_bundles[0], "-oProxyCommand=id:ferry", create=True),
+                 lambda: rollback("-oProxyCommand=id:ferry"), lambda: status("-oProxyCommand=id:ferry")):
+        with pytest.raises(ShipInputError, match="starts with '-'"):
+            call()
+
+
+# ------------------------------------------------------------------------ the CLI's bad inputs
+def _cli_cases():
+    # (name, argv with {b1}/{b2}/{robot}/{missing}/{shipped2} placeholders, exit status, message fragment)
+    return [
+        ("dash host", ["--to=-oProxyCommand=id:ferry", "--bundle", "{b1}"], 2, "starts with '-'"),
+        ("dash host, rollback", ["--to=-oProxyCommand=id:ferry", "--rollback"], 2, "starts with '-'"),
+        ("empty --to", ["--to=", "--bundle", "{b1}"], 2, "--to is empty"),
+        ("host without path", ["--to", "robot:", "--bundle", "{b1}"], 2, "give a folder after the colon"),
+        ("mistyped folder", ["--to", "{missing}", "--bundle", "{b1}"], 2, "pass --create"),
+        ("no bundle", ["--to", "{robot}", "--bundle", "{missing}", "--create"], 2, "invalid bundle"),
+        ("bundle tampered", ["--to", "{robot}", "--bundle", "{bad}", "--create"], 2, "sha256"),
+        ("bwlimit 0", ["--to", "{robot}", "--bundle", "{b1}", "--bwlimit", "0"], 2, "--bwlimit must be > 0"),
+        ("ssh config missing", ["--to", "robot:x", "--ssh-config", "{missing}"], 2, "--ssh-config"),
+        ("remote python unparsable", ["--to", "{robot}", "--remote-python", "'python3"], 2, "--remote-python"),
+        ("remote python empty", ["--to", "{robot}", "--remote-python", ""], 2, "--remote-python is empty"),
+        ("rollback, nothing there", ["--to", "{missing}", "--rollback"], 1, "nothing shipped there yet"),
+        ("rollback, no previous", ["--to", "{shipped1}", "--rollback"], 1, "no previous release"),
+        ("rollback, corrupted previous", ["--to", "{shipped2}", "--rollback"], 1, "fails its checksums"),
+        ("status of nothing", ["--to", "{missing}", "--status"], 0, ""),
+        ("first ship with --create", ["--to", "{missing}", "--bundle", "{b1}", "--create"], 0, "created"),
+    ]
+
+
+@pytest.fixture(scope="module")
+def cli_world(tmp_path_factory):
+    """Bundles and two robots, shared by the CLI cases (every case checks that it moved no robot's current):
+    ``shipped1`` has one release, ``shipped2`` two, with the previous one's model corrupted on disk."""
+    root = tmp_path_factory.mktemp("cli")
+    b1, b2 = make_bundle(root / "b1", "fer-one", b"one" * 1000), make_bundle(root / "b2", "fer-two", b"two" * 1000)
+    bad = make_bundle(root / "bad", "fer-bad", b"bad" * 100)
+    (bad / "model.onnx").write_bytes(b"tampered")
+    shipped1, shipped2 = root / "one", root / "two"
+    ship(b1, str(shipped1), create=True)
+    ship(b1, str(shipped2), create=True)
+    ship(b2, str(shipped2))
+    with open(shipped2 / os.readlink(shipped2 / "previous") / "model.onnx", "r+b") as f:
+        f.write(b"X")
+    return {"b1": b1, "b2": b2, "bad": bad, "shipped1": shipped1, "shipped2": shipped2}
+
+
+@pytest.mark.parametrize("name, argv, code, fragment", _cli_cases(), ids=[c[0] for c in _cli_cases()])
+def test_cli_bad_inputs(tmp_path, cli_world, caplog, capsys, name, argv, code, fragment):
+    shipped = (cli_world["shipped1"], cli_world["shipped2"])
+    before = {p: links(p) for p in shipped}
+    (tmp_path / "robot").mkdir()
+    subs = {**cli_world, "robot": tmp_path / "robot", "missing": tmp_path / "nope"}
+    args = [a.format(**subs) for a in argv]
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="export.ship"):
+        assert shipmod.main(args) == code, caplog.text
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    if code:
+        assert len(errors) == 1 and "\n" not in errors[0] and fragment in errors[0], errors
+        assert capsys.readouterr().out == ""
+    else:
+        assert not errors and fragment in caplog.text
+        json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {p: links(p) for p in shipped} == before  # a failed command moves no robot's current
+
+
+# ------------------------------------------------------------------------ stand-in ssh/scp (the remote code path)
+FAKE_SSH = r"""#!/bin/sh
+# stand-in for ssh: [options] -- HOST COMMAND -> runs COMMAND here (stdin passed through), as sshd would
+printf '%s
+' "$*" >> "$FAKE_SSH_LOG"
+while [ $# -gt 0 ]; do case "$1" in --) shift; break ;; -o|-F|-l) shift 2 ;; -*) shift ;; *) break ;; esac; done
+shift  # HOST
+exec sh -c "$*"
+"""
+FAKE_SCP = r"""#!/bin/sh
+# stand-in for scp: [options] -- FILES... HOST:DIR/ -> cp FILES DIR
+printf 'scp %s
+' "$*" >> "$FAKE_SSH_LOG"
+while [ $# -gt 0 ]; do case "$1" in --) shift; break ;; -o|-F|-l) shift 2 ;; -*) shift ;; *) break ;; esac; done
+eval "dest=\${$#}"
+n=$#; i=1
+for f in "$@"; do [ "$i" -lt "$n" ] && cp -- "$f" "${dest#*:}"; i=$((i + 1)); done
+exit 0
+"""
+
+
+@pytest.fixture
+def fake_ssh(tmp_path, monkeypatch):
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for name, text in (("ssh", FAKE_SSH), ("scp", FAKE_SCP)):
+        (bin_dir / name).write_text(text)
+        os.chmod(bin_dir / name, 0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("FAKE_SSH_LOG", str(tmp_path / "ssh.log"))
+    return tmp_path / "ssh.log"
+
+
+def test_remote_path_verifies_with_the_robots_python(tmp_path, two_bundles, fake_ssh):
+    b1, b2 = two_bundles
+    dest = tmp_path / "robot home"  # a space: remote paths must be quoted
+    cfg = ShipConfig(remote_python=ROBOT_PY)
+    with pytest.raises(ShipInputError, match="pass --create"):
+        ship(b1, f"robot:{dest}", cfg)
+    s1 = ship(b1, f"robot:{dest}", cfg, create=True)
+    ship(b2, f"robot:{dest}", cfg)
+    assert current_name(dest) == "fer-two"
+    calls = fake_ssh.read_text().splitlines()
+    ssh_calls = [c for c in calls if not c.startswith("scp ")]
+    assert ssh_calls and all(" -- robot " in c for c in ssh_calls), calls  # the host always comes after "--"
+    assert all(" -- " in c for c in calls if c.startswith("scp "))
+    # a robot whose Python lacks the runtime: the release is not made current
+    before = links(dest)
+    with pytest.raises(ShipError, match=r"robot's bundle reader refuses.*/nonexistent/python3"):
+        ship(make_bundle(tmp_path / "b3", "fer-three", b"three" * 100), f"robot:{dest}",
+             ShipConfig(remote_python="/nonexistent/python3"))
+    assert links(dest) == before
+    # rollback there: a corrupted previous release is refused, a good one is verified and made current
+    prev = dest / before[1]
+    break_manifest(prev)
+    rewrite_sums(prev)
+    with pytest.raises(ShipError, match="does not load with the robot's bundle reader"):
+        rollback(f"robot:{dest}", cfg)
+    assert links(dest) == before
+    shutil.rmtree(prev)
+    shutil.copytree(b1, prev)
+    rewrite_sums(prev)
+    r = rollback(f"robot:{dest}", cfg)
+    assert current_name(dest) == "fer-one" and r["current"] == f"releases/{s1['release']}"
+
+
+def test_remote_upload_failure_discards_its_staging(tmp_path, two_bundles, fake_ssh, monkeypatch):
+    b1, b2 = two_bundles
+    dest = tmp_path / "robot"
+    cfg = ShipConfig(remote_python=ROBOT_PY)
+    ship(b1, f"robot:{dest}", cfg, create=True)
+    (tmp_path / "bin" / "scp").write_text("#!/bin/sh\necho 'scp: write failed: No space left on device' >&2\n"
+                                          "exit 1\n")
+    with pytest.raises(ShipError, match="upload failed.*No space left.*current release is unchanged"):
+        ship(b2, f"robot:{dest}", cfg)
+    assert current_name(dest) == "fer-one" and not any((dest / ".staging").iterdir())
 
 
 # ------------------------------------------------------------------------ ssh on loopback
@@ -195,8 +507,8 @@ LogLevel ERROR
 def test_ssh_ship_and_rollback(sshd, tmp_path, two_bundles):
     b1, b2 = two_bundles
     dest = tmp_path / "robot home"  # a space: remote paths must be quoted
-    cfg = ShipConfig(ssh_config=str(sshd["config"]))
-    s1 = ship(b1, f"robot:{dest}", cfg)
+    cfg = ShipConfig(ssh_config=str(sshd["config"]), remote_python=ROBOT_PY)
+    s1 = ship(b1, f"robot:{dest}", cfg, create=True)
     assert current_name(dest) == "fer-one" and s1["dest"] == f"robot:{dest}"
     ship(b2, f"robot:{dest}", cfg)
     assert current_name(dest) == "fer-two"
@@ -208,8 +520,8 @@ def test_ssh_ship_and_rollback(sshd, tmp_path, two_bundles):
 def test_ssh_checksum_mismatch_keeps_previous(sshd, tmp_path, two_bundles, monkeypatch):
     b1, b2 = two_bundles
     dest = tmp_path / "robot"
-    cfg = ShipConfig(ssh_config=str(sshd["config"]))
-    first = ship(b1, f"robot:{dest}", cfg)
+    cfg = ShipConfig(ssh_config=str(sshd["config"]), remote_python=ROBOT_PY)
+    first = ship(b1, f"robot:{dest}", cfg, create=True)
     real = shipmod._upload
 
     def corrupting(target, cfg_, files, staging):
@@ -227,9 +539,9 @@ def test_ssh_checksum_mismatch_keeps_previous(sshd, tmp_path, two_bundles, monke
 def test_ssh_wrong_host_key_refused(sshd, tmp_path, two_bundles):
     b1, b2 = two_bundles
     dest = tmp_path / "robot"
-    ship(b1, f"robot:{dest}", ShipConfig(ssh_config=str(sshd["config"])))
+    ship(b1, f"robot:{dest}", ShipConfig(ssh_config=str(sshd["config"]), remote_python=ROBOT_PY), create=True)
     with pytest.raises(ShipError, match="(?i)host key"):
-        ship(b2, f"robot:{dest}", ShipConfig(ssh_config=str(sshd["wrong"])))
+        ship(b2, f"robot:{dest}", ShipConfig(ssh_config=str(sshd["wrong"]), remote_python=ROBOT_PY))
     assert current_name(dest) == "fer-one"
 
 
@@ -238,10 +550,11 @@ def test_ssh_kill_mid_transfer_keeps_previous(sshd, tmp_path, two_bundles):
     big = make_bundle(tmp_path / "big", "fer-big", os.urandom(3_000_000))
     dest = tmp_path / "robot"
     cfg = str(sshd["config"])
-    first = ship(b1, f"robot:{dest}", ShipConfig(ssh_config=cfg))
+    first = ship(b1, f"robot:{dest}", ShipConfig(ssh_config=cfg, remote_python=ROBOT_PY), create=True)
     # 3 MB at 800 Kbit/s takes ~30 s: kill the whole ship (python, ssh, scp) once the upload is under way
     proc = subprocess.Popen([sys.executable, "-m", "export.ship", "--to", f"robot:{dest}", "--bundle", str(big),
-                             "--ssh-config", cfg, "--bwlimit", "800"], cwd=REPO, start_new_session=True,
+                             "--ssh-config", cfg, "--bwlimit", "800", "--remote-python", ROBOT_PY], cwd=REPO,
+                            start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120  # generous: a loaded CI machine starts python slowly
     staged = None
@@ -258,6 +571,6 @@ def test_ssh_kill_mid_transfer_keeps_previous(sshd, tmp_path, two_bundles):
     assert current_name(dest) == "fer-one"
     assert sorted(os.listdir(dest / "releases")) == [first["release"]]
     # the next ship cleans the stale staging folder and succeeds
-    ship(big, f"robot:{dest}", ShipConfig(ssh_config=cfg))
+    ship(big, f"robot:{dest}", ShipConfig(ssh_config=cfg, remote_python=ROBOT_PY))
     assert current_name(dest) == "fer-big"
     assert not any((dest / ".staging").iterdir())

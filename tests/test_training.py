@@ -118,3 +118,24 @@ def test_augmentation_is_reproducible_from_seed_and_epoch() -> None:
     flipped[0, augment.SCALE] = flipped[0, augment.CONTRAST] = flipped[0, augment.FLIP] = 1
     torch.testing.assert_close(augment.apply(imgs[:1], flipped)[0, 0], imgs[0].float().flip(-1), atol=1e-3,
                                rtol=0)
+
+
+def test_resume_ignores_execution_only_settings(tmp_path: Path) -> None:
+    """A run started with bf16 on an AMX host resumes in fp32 with other threads elsewhere (same recipe)."""
+    x, y = _data()
+    base = dict(epochs=2, batch_size=32, lr=3e-3, seed=0, patience=100)
+    fp = {"config": {"loop": {**base, "bf16": True, "threads": 2}}}
+    torch.manual_seed(0)
+    trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
+                trainer.LoopConfig(**base, bf16=True, threads=1), augment.AugConfig(), tmp_path,
+                fingerprint=fp, max_epochs_this_run=1)
+    fp2 = {"config": {"loop": {**base, "bf16": False, "threads": 1}}}
+    st = trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
+                     trainer.LoopConfig(**base, bf16=False, threads=1), augment.AugConfig(), tmp_path,
+                     fingerprint=fp2)
+    assert st.epoch == 2 and len(st.history) == 2
+    fp3 = {"config": {"loop": {**base, "lr": 1e-3, "bf16": False, "threads": 1}}}  # a real change is refused
+    with pytest.raises(RuntimeError, match="belongs to another run"):
+        trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
+                    trainer.LoopConfig(**{**base, "lr": 1e-3}, threads=1), augment.AugConfig(), tmp_path,
+                    fingerprint=fp3)

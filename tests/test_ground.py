@@ -1,0 +1,188 @@
+"""The ground floor: the stage CLI helper (``ferry.config.stage_main``), the host record (``ferry.hostinfo``), the one
+ONNX Runtime session setup (``ferry.ort``), and that the floors import nothing above them."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ferry import config as cfgio
+from ferry import hostinfo
+from ferry.ort import session, session_options
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ------------------------------------------------------------------------ stage_main
+@dataclass(frozen=True)
+class ToyConfig:
+    n: int = 1
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.n < 1:
+            raise ValueError(f"ToyConfig: n must be >= 1, got {self.n}")
+
+
+class ToyError(ValueError):
+    pass
+
+
+def _toy_main(argv, calls, tmp_path, raises=None, result="ok"):
+    def load(path: str) -> str:
+        if not Path(path).exists():
+            raise ValueError(f"{path}: no artifact record")
+        return f"loaded:{Path(path).name}"
+
+    def stage(src, cfg, out_dir, teacher=None):
+        calls.append((src, cfg, out_dir, teacher))
+        if raises is not None:
+            raise raises
+        return None if result is None else {"out": str(out_dir), "n": cfg.n}
+
+    return cfgio.stage_main(ToyConfig, stage, argv, prog="toy", description="a toy stage", out=str(tmp_path / "o"),
+                            load=load, inputs=[cfgio.Input("--src", "input"),
+                                               cfgio.Input("--teacher", "optional teacher", required=False)],
+                            errors=(ToyError,), summary=lambda r: r)
+
+
+def test_stage_main_runs_the_stage_and_prints_its_summary(tmp_path, capsys):
+    (tmp_path / "a").write_text("x")
+    (tmp_path / "t").write_text("x")
+    (tmp_path / "c.toml").write_text('name = "from-file"\nn = 2\n')
+    calls: list = []
+    code = _toy_main(["--src", str(tmp_path / "a"), "--teacher", str(tmp_path / "t"), "--config",
+                      str(tmp_path / "c.toml"), "--set", "n=5", "--out", str(tmp_path / "x")], calls, tmp_path)
+    assert code == 0
+    src, cfg, out, teacher = calls[0]
+    assert (src, teacher, out) == ("loaded:a", "loaded:t", tmp_path / "x")
+    assert cfg == ToyConfig(n=5, name="from-file")  # --set wins over the file, the file over the defaults
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {"out": str(tmp_path / "x"), "n": 5}
+    calls.clear()
+    assert _toy_main(["--src", str(tmp_path / "a")], calls, tmp_path) == 0
+    assert calls[0][3] is None and calls[0][2] == tmp_path / "o" and calls[0][1] == ToyConfig()
+
+
+@pytest.mark.parametrize("argv, code, fragment", [
+    (["--src", "{a}", "--set", "n=0"], 2, "n must be >= 1"),
+    (["--src", "{a}", "--set", "m=3"], 2, "unknown key(s) ['m']"),
+    (["--src", "{a}", "--set", "n=three"], 2, "n: expected an integer"),
+    (["--src", "{a}", "--set", "n"], 2, "must look like key=value"),
+    (["--src", "{a}", "--config", "{tmp}/none.toml"], 2, "none.toml: no such file"),
+    (["--src", "{a}", "--config", "{tmp}/bad.toml"], 2, "bad.toml: invalid TOML"),
+    (["--src", "{tmp}/missing"], 2, "missing: no artifact record"),
+    (["--src", "{a}", "--teacher", "{tmp}/missing"], 2, "missing: no artifact record"),
+], ids=["invalid value", "unknown key", "wrong type", "no =", "no config", "bad config", "no src", "no teacher"])
+def test_stage_main_bad_input_is_one_line_and_exit_2_before_the_stage(tmp_path, caplog, capsys, argv, code, fragment):
+    (tmp_path / "a").write_text("x")
+    (tmp_path / "bad.toml").write_text("n = [\n")
+    calls: list = []
+    assert _toy_main([a.format(a=tmp_path / "a", tmp=tmp_path) for a in argv], calls, tmp_path) == code
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert calls == [] and len(errors) == 1 and fragment in errors[0] and "\n" not in errors[0], errors
+    assert errors[0].startswith("toy: ") and capsys.readouterr().out == ""
+
+
+def test_stage_main_maps_the_stages_typed_errors_to_exit_1(tmp_path, caplog, capsys):
+    (tmp_path / "a").write_text("x")
+    assert _toy_main(["--src", str(tmp_path / "a")], [], tmp_path, raises=ToyError("parity failed: 3 checks")) == 1
+    assert "toy: parity failed: 3 checks" in caplog.text and capsys.readouterr().out == ""
+    with pytest.raises(RuntimeError):  # anything else is a bug: it keeps its traceback
+        _toy_main(["--src", str(tmp_path / "a")], [], tmp_path, raises=RuntimeError("bug"))
+    assert _toy_main(["--src", str(tmp_path / "a")], [], tmp_path, result=None) == 0  # a torchrun rank > 0
+    assert capsys.readouterr().out == ""
+
+
+@pytest.mark.parametrize("module, argv, fragment", [
+    ("export.onnx_export", ["--src", "{tmp}/none.safetensors"], "no artifact record"),
+    ("export.onnx_export", ["--src", "{tmp}/none.safetensors", "--set", "opset=11"], "opset must be >= 17"),
+    ("export.quantize", ["--src", "{tmp}/none.onnx", "--set", "calib_n=0"], "calib_n must be >= 1"),
+    ("export.quantize", ["--src", "{tmp}/none.onnx", "--set", 'calibration="kl"'], "calibration must be one of"),
+    ("optimize.prune", ["--src", "{tmp}/none.safetensors", "--set", 'ratio="half"'], "ratio: expected a number"),
+    ("optimize.prune", ["--src", "{tmp}/a.safetensors", "--teacher", "{tmp}/none.safetensors"], "no artifact record"),
+], ids=["export-src", "export-opset", "quantize-calib_n", "quantize-calibration", "prune-ratio", "prune-teacher"])
+def test_the_stage_clis_refuse_bad_input_with_exit_2(tmp_path, caplog, module, argv, fragment):
+    import importlib
+
+    from compress_helpers import tiny_artifact
+
+    if "{tmp}/a.safetensors" in argv:
+        tiny_artifact(tmp_path, name="a", widths=(8, 16), depth=1, steps=1)
+    mod = importlib.import_module(module)
+    assert mod.main([a.format(tmp=tmp_path) for a in argv]) == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and fragment in errors[0], errors
+
+
+# ------------------------------------------------------------------------ hostinfo
+def test_isa_is_one_ordered_list():
+    assert hostinfo.isa(["amx_int8", "foo", "avx2", "sse4_2", "avx512_vnni"]) == ["sse4_2", "avx2", "avx512_vnni",
+                                                                                    "amx_int8"]
+    assert len(set(hostinfo.ISA_FLAGS)) == len(hostinfo.ISA_FLAGS)
+    for flag in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16"):  # what quantize needs
+        assert flag in hostinfo.ISA_FLAGS
+
+
+def test_hardware_record():
+    import torch
+
+    hw = hostinfo.hardware()
+    model, flags = hostinfo.cpu_model_and_flags()
+    assert set(hw) == {"cpu", "isa", "cores", "torch_threads", "machine"}
+    assert hw["cpu"] == model and hw["isa"] == hostinfo.isa(flags) and set(hw["isa"]) <= set(flags)
+    assert hw["cores"] == os.cpu_count() and hw["torch_threads"] == torch.get_num_threads()
+    json.dumps(hw)
+
+
+# ------------------------------------------------------------------------ ort
+def test_session_options_are_the_robots():
+    import onnxruntime as ort
+
+    so = session_options(3)
+    assert (so.intra_op_num_threads, so.inter_op_num_threads) == (3, 1)
+    assert so.execution_mode == ort.ExecutionMode.ORT_SEQUENTIAL
+    assert so.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    assert session_options(1, optimize=False).graph_optimization_level == ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        session_options(0)
+
+
+def test_session_runs_a_model(tmp_path):
+    import onnx
+    from onnx import TensorProto, helper
+
+    g = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, 3])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [None, 3])])
+    onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(tmp_path / "relu.onnx"))
+    sess = session(tmp_path / "relu.onnx", threads=1)
+    assert sess.get_providers() == ["CPUExecutionProvider"]
+    out = sess.run(["y"], {"x": np.array([[-1.0, 0.0, 2.0]], np.float32)})[0]
+    assert out.tolist() == [[0.0, 0.0, 2.0]]
+
+
+# ------------------------------------------------------------------------ floors
+LAYERS = r"""
+import sys
+import ferry.config, ferry.hostinfo, ferry.io, ferry.ort
+above = sorted(m for m in sys.modules if m.split(".")[0] in ("models", "optimize", "export", "profiles", "ferry_robot")
+               or m in ("torch", "onnx", "onnxruntime"))
+assert not above, "the ground floor imports " + str(above)
+import models.checkpoint
+up = sorted(m for m in sys.modules if m.split(".")[0] in ("optimize", "export", "profiles"))
+assert not up, "models.checkpoint imports " + str(up)
+print("ok")
+"""
+
+
+def test_floors_import_nothing_above_them():
+    proc = subprocess.run([sys.executable, "-c", LAYERS], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]
