@@ -76,7 +76,7 @@ def audit(session: nox.Session) -> None:
 @nox.session(python=False)
 def evaluate(session: nox.Session) -> None:
     """Evaluate an artifact on DIR/test: accuracy with Wilson CIs, per-class recall, confusion (JSON last line)."""
-    _stage(session, "ferry.evaluate")
+    _stage(session, "profiles.evaluate")
 
 
 @nox.session(python=False)
@@ -88,7 +88,7 @@ def teacher(session: nox.Session) -> None:
 @nox.session(python=False)
 def distill(session: nox.Session) -> None:
     """Run a recipe end to end: teacher (if missing) → distill → prune → export → quantize."""
-    _stage(session, "ferry.pipeline")
+    _stage(session, "pipeline.run")
 
 
 @nox.session(python=False)

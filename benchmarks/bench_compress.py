@@ -38,7 +38,7 @@ from ferry_robot.preprocess import Preprocess  # noqa: E402
 from models.artifact import Artifact  # noqa: E402
 from optimize.prune import load_pruned  # noqa: E402
 from ferry.hostinfo import hardware  # noqa: E402
-from profiles import stats  # noqa: E402
+from ferry import stats  # noqa: E402
 
 log = logging.getLogger("bench_compress")
 

@@ -17,7 +17,7 @@ Run, with the 2 cores free (latency measured beside a training is meaningless; t
 and pass ``reports/peers.json`` to the profile report (``profiles.report.write_report(..., peers=...)``).
 ``--limit N`` runs a seeded random subset of N test images (a correctness check; every figure is then marked).
 
-What it measures, with ferry's own statistics (``profiles.stats``) and data layer (``ferry.data``):
+What it measures, with ferry's own statistics (``ferry.stats``) and data layer (``ferry.data``):
 
 - accuracy on FER2013's test split (every image under ``DATA/test/``, or the CSV's PublicTest rows; n = 3,589)
   with Wilson 98 % (z = 2.33) and 95 % intervals, per-class recall with Wilson 98 % intervals, macro-F1, the
@@ -60,7 +60,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.peers import fer_model  # noqa: E402
 from ferry.io import write_bytes_atomic, write_json_atomic  # noqa: E402
 from ferry_robot import LABELS  # noqa: E402
-from profiles import stats  # noqa: E402
+from ferry import stats  # noqa: E402
 
 log = logging.getLogger("bench_peers")
 FORMAT = "ferry.peers/1"
@@ -119,7 +119,7 @@ def paired(ref: Preds, cand: Preds) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------------------- figures
 def accuracy_block(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, Any]:
     """ferry's accuracy record (as ``profiles.measure`` writes it): summary, CIs, per class, macro-F1, confusion."""
-    from ferry.evaluate import summarize
+    from profiles.evaluate import summarize
 
     out = summarize(y_true, y_pred)
     cm = np.asarray(out["confusion"])
@@ -161,7 +161,7 @@ def time_interleaved(fns: dict[str, Callable[[], Any]], warmup: int, runs: int, 
 
 def measure_latency(peer: fer_model.FerPeer, ferry_runner: Callable[[list[np.ndarray]], Any] | None, profile,
                     runs: int, rounds: int) -> dict[str, dict[str, Any]]:
-    """Latency summaries (``profiles.stats.latency_summary``) of "peer", "peer+flip" and "ferry" at batch 1
+    """Latency summaries (``ferry.stats.latency_summary``) of "peer", "peer+flip" and "ferry" at batch 1
     ("... face") and at the profile's faces per frame ("... frame"), end to end on random crops of the profile's
     crop size, interleaved."""
     m = profile.measure
@@ -240,7 +240,7 @@ def run_against(path: Path, images: np.ndarray, keys: np.ndarray, labels: np.nda
     if path.suffix == ".npz":
         return Preds.load(path), {"name": path.name, "stage": "predictions", "kind": "preds.npz", "path": str(path),
                                   "tta": "as measured"}, None
-    from ferry.evaluate import load_predictor, predict
+    from profiles.evaluate import load_predictor, predict
 
     info = describe_against(path)
     mode = tta if tta != "auto" else (info.get("declared_tta") or "none")
@@ -260,7 +260,7 @@ def run_against(path: Path, images: np.ndarray, keys: np.ndarray, labels: np.nda
 # ---------------------------------------------------------------------------------------------------------- data
 def load_test(data: Path, limit: int | None, seed: int = 0):
     """(test split, its full size) through ferry's data layer; ``limit``: a seeded random subset of that many."""
-    from ferry.evaluate import load_test_split
+    from profiles.evaluate import load_test_split
 
     test = load_test_split(data)
     full = len(test)

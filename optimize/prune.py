@@ -38,7 +38,7 @@ from models import checkpoint, registry
 from models.artifact import Artifact
 from models.checkpoint import PRUNING_FORMAT, PRUNING_KEY, history_json, layer_widths
 from optimize import augment, trainer
-from profiles import stats
+from ferry import stats
 
 log = logging.getLogger(__name__)
 

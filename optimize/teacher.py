@@ -25,7 +25,7 @@ from models import checkpoint, registry
 from models import pretrained as pretrained_io
 from models.artifact import Artifact
 from optimize import augment, trainer
-from profiles import stats
+from ferry import stats
 
 log = logging.getLogger(__name__)
 

@@ -237,13 +237,13 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
 
         torch.set_num_threads(cores)
         rss_base = _rss_mb()
-        from ferry.evaluate import load_predictor
+        from profiles.evaluate import load_predictor
 
         t0 = time.perf_counter()
         p = load_predictor(spec["path"], threads=cores)
         load_s = time.perf_counter() - t0
 
-        from ferry.evaluate import predict
+        from profiles.evaluate import predict
 
         def run(batch):
             return predict(p, batch, spec.get("tta", "none"))
@@ -270,10 +270,10 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
 def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
     """Predict every test image; writes per-item predictions (keys, labels, scores) to spec['preds']."""
     from ferry.data import load_folder
-    from ferry.evaluate import OnnxPredictor, load_predictor, predict, summarize
+    from profiles.evaluate import OnnxPredictor, load_predictor, predict, summarize
     from ferry_robot import LABELS
     from ferry_robot.preprocess import Preprocess
-    from profiles.stats import Z95, Z98, per_class_recall_ci, wilson_ci
+    from ferry.stats import Z95, Z98, per_class_recall_ci, wilson_ci
 
     data = load_folder(spec["data"], subdirs=("test",), progress=False)
     cores = spec["cores"]
@@ -399,7 +399,7 @@ def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta
 
 
 def _summarise_latency(raw: dict[str, Any], timings_path: Path) -> dict[str, Any]:
-    from profiles.stats import latency_summary
+    from ferry.stats import latency_summary
 
     face = np.asarray(raw.pop("samples_face_ms"))
     frame = np.asarray(raw.pop("samples_frame_ms"))
@@ -433,7 +433,7 @@ def load_preds(path: str | Path) -> dict[str, np.ndarray]:
 
 def paired(reference_preds: str | Path, candidate_preds: str | Path) -> dict[str, Any]:
     """McNemar (exact) and the paired-difference CI of candidate vs reference, items matched by image key."""
-    from profiles.stats import paired_test
+    from ferry.stats import paired_test
 
     a, b = load_preds(reference_preds), load_preds(candidate_preds)
     ia = {k: i for i, k in enumerate(a["keys"].tolist())}

@@ -123,7 +123,7 @@ def test_bundle_is_reproducible(bundles):
 
 
 def test_matches_ferry_evaluate(bundles, fer_dir):
-    from ferry.evaluate import evaluate
+    from profiles.evaluate import evaluate
 
     m = json.loads((bundles["int8"] / "manifest.json").read_text())
     r = evaluate(bundles["int8"], fer_dir)

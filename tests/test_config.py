@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from ferry import config as cfgio
-from ferry.pipeline import Recipe, load_recipe
+from pipeline.run import Recipe, load_recipe
 from optimize.teacher import TeacherConfig
 
 

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ferry import evaluate
+from profiles import evaluate
 from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
-from profiles import stats
+from ferry import stats
 from tests.conftest import write_kaggle_folder
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,7 +32,7 @@ def test_evaluate_cli_last_line_is_the_json_summary(tmp_path: Path) -> None:
     first = sorted((root / "test" / "happy").iterdir())[0]
     first.rename(first.with_name("my_face.jpg"))
     ck = _tiny(tmp_path)
-    out = subprocess.run([sys.executable, "-m", "ferry.evaluate", str(ck), "--data", str(root)], cwd=REPO,
+    out = subprocess.run([sys.executable, "-m", "profiles.evaluate", str(ck), "--data", str(root)], cwd=REPO,
                          capture_output=True, text=True, timeout=300,
                          env={"PATH": "/usr/bin:/bin", "FERRY_CACHE_DIR": str(tmp_path / "c")})
     assert out.returncode == 0, out.stderr[-2000:]

@@ -184,13 +184,13 @@ def test_broken_artifact_fails_alone(tmp_path, chain, fer_dir):
 
 
 def test_profile_under_flip_tta_measures_what_the_robot_runs(tmp_path, chain, fer_dir):
-    """--tta flip: accuracy is the flip-averaged prediction (as ferry.evaluate computes it), the record and the
+    """--tta flip: accuracy is the flip-averaged prediction (as profiles.evaluate computes it), the record and the
     released manifest say so, and the robot's reader gets the same mode."""
     import numpy as np
 
     from export import release
     from ferry.data import load_folder
-    from ferry.evaluate import load_predictor, predict
+    from profiles.evaluate import load_predictor, predict
     from ferry_robot.bundle import load_bundle
 
     prof = write_profile(tmp_path / "fast.toml")

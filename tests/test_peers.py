@@ -399,7 +399,7 @@ def test_real_fer_model_gives_7_softmax_outputs():
 @needs_h5py
 def test_real_fer_model_on_fer2013_subset(fer2013_dir):
     w = _real_weights()
-    from ferry.evaluate import load_test_split
+    from profiles.evaluate import load_test_split
 
     test = load_test_split(fer2013_dir)
     idx = np.random.default_rng(0).choice(len(test), 200, replace=False)
@@ -436,7 +436,7 @@ def test_bench_peers_end_to_end(tmp_path, peer64, kaggle_folder, capsys):
     from profiles.report import load_peers
 
     # ferry's side as a profile predictions file: right on every image but the first two (by key)
-    from ferry.evaluate import load_test_split
+    from profiles.evaluate import load_test_split
 
     test = load_test_split(kaggle_folder)
     order = np.argsort(test.keys)

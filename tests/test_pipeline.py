@@ -6,8 +6,9 @@ import onnx
 import pytest
 
 from ferry import config as cfgio
-from ferry import pipeline, synthetic
-from ferry.pipeline import Recipe, run, stage_configs
+from ferry import synthetic
+from pipeline import run as pipeline
+from pipeline.run import Recipe, run, stage_configs
 from models.artifact import Artifact
 
 

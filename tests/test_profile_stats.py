@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy import stats as st
 
-from profiles import measure, stats
+from ferry import stats
+from profiles import measure
 
 N, P, Z = 3589, 0.70, 2.33
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from ferry import evaluate
+from profiles import evaluate
 from ferry.data import load_folder
 from ferry_robot import tta
 from ferry_robot.preprocess import Preprocess
@@ -100,7 +100,7 @@ def test_evaluate_cli_reports_every_tta_mode_and_ensembles(tmp_path: Path) -> No
     root = write_kaggle_folder(tmp_path / "fer", test_per_class=3)
     a, b = _tiny(tmp_path, 0, "a"), _tiny(tmp_path, 1, "b")
     env = {"PATH": "/usr/bin:/bin", "FERRY_CACHE_DIR": str(tmp_path / "c")}
-    out = subprocess.run([sys.executable, "-m", "ferry.evaluate", str(a), str(b), "--data", str(root),
+    out = subprocess.run([sys.executable, "-m", "profiles.evaluate", str(a), str(b), "--data", str(root),
                           "--tta", "flip,none", "--weights", "2,1"], cwd=REPO, capture_output=True, text=True,
                          timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
@@ -121,7 +121,7 @@ def test_evaluate_cli_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
     env = {"PATH": "/usr/bin:/bin", "FERRY_CACHE_DIR": str(tmp_path / "c")}
 
     def run(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "ferry.evaluate", *args], cwd=REPO, capture_output=True,
+        return subprocess.run([sys.executable, "-m", "profiles.evaluate", *args], cwd=REPO, capture_output=True,
                               text=True, timeout=300, env=env)
 
     pth = tmp_path / "w.pth"

@@ -1,6 +1,6 @@
 """Evaluate a model artifact (or an ensemble of them) on FER2013's test split, with or without test-time augmentation.
 
-``python -m ferry.evaluate ARTIFACT [ARTIFACT ...] --data DIR|CSV [--tta none,flip,tencrop] [--weights 0.6,0.4]``
+``python -m profiles.evaluate ARTIFACT [ARTIFACT ...] --data DIR|CSV [--tta none,flip,tencrop] [--weights 0.6,0.4]``
 
 ARTIFACT is a ferry checkpoint (``.safetensors``; checked against its ``.artifact.json`` when one is beside it), an
 ONNX artifact (``.onnx`` with its ``.artifact.json``) or a release bundle folder (``manifest.json`` + ``model.onnx``).
@@ -27,7 +27,7 @@ from ferry.data import DataError, load_csv, load_folder, resolve_data_dir
 from ferry_robot import LABELS
 from ferry_robot import tta as tta_mod
 from ferry_robot.preprocess import ContractError, Preprocess
-from profiles import stats
+from ferry import stats
 
 log = logging.getLogger(__name__)
 
