@@ -147,7 +147,9 @@ def load_predictor(path: str | Path, threads: int = 2) -> Predictor:
         from ferry_robot.bundle import load_bundle
 
         b = load_bundle(str(path))
-        return OnnxPredictor(Path(b.model_path), b.preprocess, b.labels, threads, b.output_kind)
+        pred = OnnxPredictor(Path(b.model_path), b.preprocess, b.labels, threads, b.output_kind)
+        pred.tta = b.tta  # the release's own TTA: what "--tta auto" evaluates
+        return pred
     if path.name.endswith(".artifact.json"):
         path = path.with_name(path.name[: -len(".artifact.json")])
     if path.suffix == ".onnx":
@@ -195,11 +197,14 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
     arts = [artifacts] if isinstance(artifacts, (str, Path)) else list(artifacts)
     modes = [tta] if isinstance(tta, str) else list(tta)
     for m in modes:
-        tta_mod.check_mode(m)
+        if m != "auto":
+            tta_mod.check_mode(m)
     if weights is not None and len(weights) != len(arts):
         raise EvaluateError(f"--weights has {len(weights)} values for {len(arts)} artifacts")
     data = load_test_split(data_dir)
     preds = [load_predictor(a, threads) for a in arts]
+    own = getattr(preds[0], "tta", "none")  # "auto": a release bundle's own TTA, else none
+    modes = list(dict.fromkeys(own if m == "auto" else m for m in modes))
     for a, p in zip(arts, preds):
         if tuple(p.labels) != tuple(LABELS):
             raise EvaluateError(f"{a}: label order {p.labels} differs from FER2013's {LABELS}")
@@ -238,8 +243,9 @@ def main(argv: list[str] | None = None) -> int:
                                                 "several = an ensemble")
     ap.add_argument("--data", help="FER2013 folder with test/<class>/*.jpg or the Kaggle CSV (default: $FER2013_DIR)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--tta", default="none", help=f"comma-separated TTA modes from {list(tta_mod.MODES)}; the first "
-                                                  f"is the headline, every one is in by_tta (default none)")
+    ap.add_argument("--tta", default="auto", help=f"comma-separated TTA modes from {list(tta_mod.MODES)} or 'auto' "
+                                                  f"(a release bundle's own, else none); the first is the headline, "
+                                                  f"every one is in by_tta (default auto)")
     ap.add_argument("--weights", type=_floats, help="ensemble weights, comma-separated (default: equal)")
     args = ap.parse_args(argv)
     from ferry.config import setup_logging
@@ -248,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1:
         ap.error(f"--threads must be >= 1, got {args.threads}")
     modes = [m.strip() for m in args.tta.split(",") if m.strip()]
-    bad = [m for m in modes if m not in tta_mod.MODES]
+    bad = [m for m in modes if m not in tta_mod.MODES and m != "auto"]
     if bad or not modes:
         ap.error(f"--tta: unknown mode(s) {bad or [args.tta]}; choose from {list(tta_mod.MODES)}")
     data = resolve_data_dir(args.data)

@@ -147,7 +147,7 @@ def face_image(tmp_path_factory) -> str:
 def test_round_trip_and_bad_frames(master, face_image) -> None:
     node = Node(master)
     try:
-        node.wait_for("ferry: tiny-fixture on")
+        node.wait_for("ferry: tiny-fixture (yunet detector, align off) on")
         out = client(master, face_image, "--want-head", "--bad")
     finally:
         rc, log = node.stop()
@@ -172,7 +172,7 @@ def test_round_trip_and_bad_frames(master, face_image) -> None:
 def test_survives_master_restart(master, face_image) -> None:
     node = Node(master)
     try:
-        node.wait_for("ferry: tiny-fixture on")
+        node.wait_for("ferry: tiny-fixture (yunet detector, align off) on")
         first = client(master, face_image)
         assert first["missing"] == []
         old_pid = master.proc.pid

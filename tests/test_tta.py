@@ -163,3 +163,21 @@ def test_evaluate_reads_the_kaggle_csv_publictest_rows(tmp_path: Path) -> None:
     os.environ.setdefault("FERRY_CACHE_DIR", str(tmp_path / "c"))
     r = evaluate.evaluate(_tiny(tmp_path), csv)
     assert r["n"] == 5
+
+
+def test_evaluate_auto_tta_is_the_bundles_own(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A release bundle evaluates under the TTA its manifest declares unless --tta says otherwise."""
+    root = write_kaggle_folder(tmp_path / "fer", test_per_class=2)
+    ck = _tiny(tmp_path)
+    pred = evaluate.load_predictor(ck)
+
+    class FakeBundlePredictor:
+        preprocess, labels, output_kind, tta = pred.preprocess, pred.labels, "logits", "flip"
+
+        def scores(self, x):
+            return pred.scores(x)
+
+    monkeypatch.setattr(evaluate, "load_predictor", lambda a, threads=2: FakeBundlePredictor())
+    r = evaluate.evaluate(ck, root, tta="auto")
+    assert r["tta"] == "flip" and list(r["by_tta"]) == ["flip"]
+    assert evaluate.evaluate(ck, root, tta=["none", "auto"])["by_tta"].keys() == {"none", "flip"}
