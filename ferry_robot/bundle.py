@@ -23,12 +23,12 @@ and each is checked for size and sha256 at load.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from typing import Any, Dict, List, Optional
 
 from ferry_robot import tta as tta_mod
+from ferry_robot.detect import sha256_of
 from ferry_robot.preprocess import ContractError, Preprocess
 
 FORMAT = "ferry.release/1"
@@ -44,14 +44,6 @@ TTA_KEYS = {"mode", "merge"}
 
 class BundleError(ValueError):
     """A release bundle is invalid; the message lists every problem and the bundle's path."""
-
-
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def bare_name_problem(name: Any, what: str) -> Optional[str]:
@@ -234,7 +226,7 @@ def _check_file(root: str, entry: Dict[str, Any], what: str, verify: bool) -> Li
     size = os.path.getsize(path)
     if size != entry["size_bytes"]:
         problems.append("{} size is {} bytes, manifest says {}".format(what, size, entry["size_bytes"]))
-    digest = _sha256(path)
+    digest = sha256_of(path)
     if digest != entry["sha256"]:
         problems.append("{} sha256 is {}, manifest says {}".format(what, digest, entry["sha256"]))
     return problems

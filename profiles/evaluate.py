@@ -73,12 +73,9 @@ class TorchPredictor(_Base):
 class OnnxPredictor(_Base):
     def __init__(self, model_path: Path, preprocess: Preprocess, labels: Sequence[str] | None, threads: int = 2,
                  output_kind: str = "logits"):
-        import onnxruntime as ort
+        from ferry.ort import session
 
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(model_path), so, providers=["CPUExecutionProvider"])
+        self.session = session(model_path, threads)
         self.input_name = self.session.get_inputs()[0].name
         self.preprocess = preprocess
         meta = self.session.get_modelmeta().custom_metadata_map
