@@ -38,6 +38,7 @@ from models import checkpoint, registry
 from models.artifact import Artifact
 from models.checkpoint import PRUNING_FORMAT, PRUNING_KEY, history_json, layer_widths
 from optimize import augment, trainer
+from optimize.kd import TEACHER_TTA
 from ferry import stats
 
 log = logging.getLogger(__name__)
@@ -67,6 +68,8 @@ class PruneConfig:
     cache_dir: str = ""  # teacher-logit cache root; "" = the distill stage's ($FERRY_CACHE_DIR/logits)
     cache_epochs: int = 0  # cached augmentations; 0 = steps × recovery_epochs. Set to the distill recipe's
     #                        epoch count (with the same aug and loop.seed) to reuse its cache as is.
+    teacher_tta: str = ""  # views the cached teacher logits average ("none" | "flip"); "" = "none" here, and
+    #                        the [distill] table's in a recipe (so its cache is reused)
     taylor_batches: int = 8  # labelled batches whose gradients feed the Taylor importance
     max_layer_ratio: float = 0.9  # no layer loses more than this fraction of its channels
     train_subset: int = 0  # recover on this many training images (seeded draw); 0 = all of them
@@ -94,6 +97,9 @@ class PruneConfig:
             errs.append(f"train_subset must be >= 0, got {self.train_subset}")
         if self.cache_epochs < 0:
             errs.append(f"cache_epochs must be >= 0, got {self.cache_epochs}")
+        if self.teacher_tta not in ("",) + TEACHER_TTA:
+            errs.append(f"teacher_tta must be one of {list(TEACHER_TTA)} (or \"\" for none), "
+                        f"got {self.teacher_tta!r}")
         if self.taylor_batches < 1:
             errs.append(f"taylor_batches must be >= 1, got {self.taylor_batches}")
         if not self.ratio <= self.max_layer_ratio < 1.0:
@@ -194,7 +200,8 @@ def _logit_cache(teacher: Artifact, data: Prepared, cfg: PruneConfig) -> Any:
 
     cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir() / "logits"
     return LogitCache.build([teacher], data.train_x, data.content_hash, cfg.aug, cfg.loop.seed,
-                            cfg.cache_epochs or cfg.steps * cfg.recovery_epochs, cache_dir)
+                            cfg.cache_epochs or cfg.steps * cfg.recovery_epochs, cache_dir,
+                            tta=cfg.teacher_tta or "none", bf16=cfg.loop.bf16)
 
 
 class _Shifted:

@@ -7,8 +7,10 @@ stopped and skips stages whose output already exists for the same input.
 The whole recipe is typed and checked when it loads — every stage table, ``[prune]``, ``[export]`` and
 ``[quantize]`` included — so a typo or a wrong type is reported before anything trains. An empty data source in
 a later stage's table (``[prune.data] source``, ``[export] parity_source``, ``[quantize] calib_source``) and
-``[prune] cache_epochs = 0`` mean "the recipe's": the data ``[distill]`` resolved, and the distill cache's epochs
-(so the prune stage reuses the teacher logits distill cached).
+``[prune] cache_epochs = 0`` mean "the recipe's": the data ``[distill]`` resolved, and the distill cache's epochs.
+So that pruning recovery reuses the teacher logits distill cached (same teacher, images, augmentations, seed and
+TTA), ``[prune]`` also takes ``[distill]``'s ``teacher_tta`` when its own is ``""``, and ``[distill]``'s data
+split, ``[aug]`` and loop seed when its own tables are left at their defaults.
 """
 
 from __future__ import annotations
@@ -23,11 +25,13 @@ from export.onnx_export import ExportConfig, export
 from export.quantize import QuantizeConfig, quantize
 from ferry import config as cfgio
 from ferry.data import DataError, resolve_data_dir
-from ferry.splits import resolve_source
+from ferry.splits import DataConfig, resolve_source
 from models.artifact import Artifact, ArtifactError
+from optimize.augment import AugConfig
 from optimize.distill import DistillConfig, distill
 from optimize.prune import PruneConfig, prune
 from optimize.teacher import TeacherConfig, train_teacher
+from optimize.trainer import LoopConfig
 
 log = logging.getLogger(__name__)
 
@@ -62,9 +66,13 @@ def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
 
 def stage_configs(recipe: Recipe, source: str) -> tuple[PruneConfig, ExportConfig, QuantizeConfig]:
     """The later stages' configs with what they inherit from the recipe filled in (see the module's doc)."""
-    p, e, q = recipe.prune, recipe.export, recipe.quantize
-    p = replace(p, data=replace(p.data, source=p.data.source or source),
-                cache_epochs=p.cache_epochs or recipe.distill.cache_epochs or recipe.distill.loop.epochs)
+    p, e, q, d = recipe.prune, recipe.export, recipe.quantize, recipe.distill
+    data = d.data if replace(p.data, source="") == DataConfig() else p.data
+    p = replace(p, data=replace(data, source=p.data.source or source),
+                aug=d.aug if p.aug == AugConfig() else p.aug,
+                loop=replace(p.loop, seed=d.loop.seed) if p.loop.seed == LoopConfig().seed else p.loop,
+                teacher_tta=p.teacher_tta or d.teacher_tta,
+                cache_epochs=p.cache_epochs or d.cache_epochs or d.loop.epochs)
     return p, replace(e, parity_source=e.parity_source or source), replace(q, calib_source=q.calib_source or source)
 
 

@@ -61,6 +61,18 @@ def test_later_stages_inherit_the_recipes_data_and_cache_epochs() -> None:
     assert own.prune.ratio == p.ratio and own.quantize.calib_n == q.calib_n  # nothing else changes
 
 
+def test_prune_takes_the_distill_caches_tta_aug_split_and_seed() -> None:
+    """So that recovery reads the logits distill cached (the cache key holds all four), unless prune sets its own."""
+    d = {"teacher_tta": "flip", "data": {"drop_conflicts": True, "val_fraction": 0.2},
+         "aug": {"rotation": 15.0, "erase_p": 0.5}, "loop": {"seed": 3}}
+    p = stage_configs(cfgio.from_dict(Recipe, {"distill": d}), "/d")[0]
+    assert p.teacher_tta == "flip" and p.aug.rotation == 15.0 and p.aug.erase_p == 0.5 and p.loop.seed == 3
+    assert p.data.drop_conflicts and p.data.val_fraction == 0.2 and p.data.source == "/d"
+    own = {"teacher_tta": "none", "aug": {"rotation": 5.0}, "data": {"val_fraction": 0.05}, "loop": {"seed": 9}}
+    p = stage_configs(cfgio.from_dict(Recipe, {"distill": d, "prune": own}), "/d")[0]
+    assert (p.teacher_tta, p.aug.rotation, p.data.val_fraction, p.loop.seed) == ("none", 5.0, 0.05, 9)
+
+
 def _bad_recipe_cases():
     # (name, recipe TOML or None for a missing file, extra argv, message fragment); every one exits 2 untrained
     return [

@@ -128,3 +128,18 @@ def test_load_model_reads_unpruned_checkpoints(tmp_path):
     model, card = checkpoint.load_model(src.path)
     assert "pruning" not in card and registry.count_params(model) == src.metrics["params"]
     assert np.isfinite(model(torch.zeros(1, 1, 48, 48)).detach().numpy()).all()
+
+
+def test_recovery_cache_is_the_distill_stages_with_its_tta(tmp_path, data, src):
+    """Pruning recovery opens the very cache a flip-TTA distill run built (same key), not a plain-logit one."""
+    from optimize.kd import LogitCache
+
+    cfg = _cfg(cache_dir=str(tmp_path / "logits"), teacher_tta="flip", cache_epochs=2)
+    built = LogitCache.build([src], data.train_x, data.content_hash, cfg.aug, cfg.loop.seed, 2,
+                             tmp_path / "logits", tta="flip")
+    got = P._logit_cache(src, data, cfg)
+    assert got.root == built.root and got.meta["teacher_tta"] == "flip"
+    plain = P._logit_cache(src, data, _cfg(cache_dir=str(tmp_path / "logits"), cache_epochs=2))
+    assert plain.root != built.root and "teacher_tta" not in plain.meta
+    with pytest.raises(ValueError, match="teacher_tta"):
+        _cfg(teacher_tta="tencrop")
