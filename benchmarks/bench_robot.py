@@ -47,6 +47,7 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from ferry import hostinfo  # noqa: E402  (stdlib only)
 from ferry_robot import LABELS  # noqa: E402
 from ferry_robot.bundle import load_bundle  # noqa: E402
 from ferry_robot.compose import compose_frame, fer_dir, load_faces  # noqa: E402
@@ -85,18 +86,8 @@ print(sum(p.numel() for p in m.parameters()))
 
 # ---------------------------------------------------------------------- helpers
 def cpu_info() -> Dict[str, Any]:
-    model, flags = platform.processor() or "unknown", set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name") and model in ("unknown", "", "x86_64"):
-                    model = line.split(":", 1)[1].strip()
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    isa = [f for f in ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f in flags]
-    return {"model": model, "isa": isa, "logical_cpus": os.cpu_count()}
+    model, flags = hostinfo.cpu_model_and_flags()
+    return {"model": model, "isa": hostinfo.isa(flags), "logical_cpus": os.cpu_count()}
 
 
 def peak_rss_mb() -> float:

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from ferry import hostinfo  # noqa: E402
 from ferry.hostinfo import cpu_model_and_flags  # noqa: E402
 from ferry_robot.preprocess import Preprocess  # noqa: E402
 from models import registry  # noqa: E402
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     cpu, flags = cpu_model_and_flags()
-    isa = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8") if f in flags]
+    isa = hostinfo.isa(flags)
     rows = []
     print(f"CPU: {cpu}; ISA: {' '.join(isa)}; torch {torch.__version__}; {args.threads} threads; batch {args.batch}")
     print("| arch | params | MACs/img | precision | img/s |\n|---|---|---|---|---|")

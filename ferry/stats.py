@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, Sequence
 
 import numpy as np
 from scipy import stats as _st
@@ -75,6 +76,19 @@ def macro_f1(cm: np.ndarray) -> float:
     rec = tp / np.maximum(cm.sum(axis=1), 1)
     f1 = np.where(prec + rec > 0, 2 * prec * rec / np.maximum(prec + rec, 1e-12), 0.0)
     return float(f1.mean())
+
+
+def classification_summary(y_true: np.ndarray, y_pred: np.ndarray, labels: Sequence[str]) -> dict[str, Any]:
+    """The summary every evaluation writes (training cards, ``nox -s evaluate``): accuracy with Wilson and normal
+    CIs, per-class recall, macro-F1, the confusion matrix and the label order."""
+    y_true, y_pred = np.asarray(y_true), np.asarray(y_pred)
+    cm = confusion_matrix(y_true, y_pred, len(labels))
+    out: dict[str, Any] = dict(accuracy_summary(y_true == y_pred))
+    out["per_class_recall"] = {name: float(r) for name, r in zip(labels, per_class_recall(cm))}
+    out["macro_f1"] = macro_f1(cm)
+    out["confusion"] = cm.tolist()
+    out["labels"] = list(labels)
+    return out
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,12 @@ class Preprocess:
             v = np.repeat(v, self.channels)
         return v.reshape(1, self.channels, 1, 1)
 
+    @property
+    def channel_stats(self) -> Tuple[np.ndarray, np.ndarray]:
+        """(mean, std) as float32 (1, C, 1, 1), one value per model input channel: what :meth:`normalize`
+        subtracts and divides by after scaling (the training loop applies the same numbers as tensors)."""
+        return self._per_channel(self.mean), self._per_channel(self.std)
+
     # ------------------------------------------------------------------ the contract
     def resize(self, crop: np.ndarray) -> np.ndarray:
         """uint8 grayscale crop (H, W) -> uint8 (h, w) at the model's size."""

@@ -75,12 +75,7 @@ def evaluate_split(model: torch.nn.Module, x: np.ndarray, y: np.ndarray, pre: Pr
     from ferry_robot import tta as tta_mod
 
     def summary(logits: np.ndarray) -> dict[str, Any]:
-        pred = logits.argmax(1)
-        cm = stats.confusion_matrix(y, pred, len(LABELS))
-        out = stats.accuracy_summary(pred == y)
-        out["per_class_recall"] = dict(zip(LABELS, [float(r) for r in stats.per_class_recall(cm)]))
-        out["macro_f1"] = stats.macro_f1(cm)
-        return out
+        return stats.classification_summary(y, logits.argmax(1), LABELS)
 
     result = summary(trainer.predict_logits(model, x, pre, progress=True, desc="test"))
     result["tta"] = {}

@@ -118,8 +118,7 @@ def to_input(pixels: torch.Tensor, pre: Preprocess) -> torch.Tensor:
     x = pixels * pre.scale
     if pre.channels == 3:
         x = x.expand(-1, 3, -1, -1)
-    mean = torch.tensor(pre._per_channel(pre.mean))
-    std = torch.tensor(pre._per_channel(pre.std))
+    mean, std = (torch.from_numpy(v) for v in pre.channel_stats)
     return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
 
 

@@ -179,13 +179,7 @@ def load_test_split(data: str | Path):
 
 
 def summarize(y_true: np.ndarray, y_pred: np.ndarray, labels: Sequence[str] = LABELS) -> dict:
-    cm = stats.confusion_matrix(y_true, y_pred, len(labels))
-    out = stats.accuracy_summary(y_true == y_pred)
-    out["per_class_recall"] = {name: float(r) for name, r in zip(labels, stats.per_class_recall(cm))}
-    out["macro_f1"] = stats.macro_f1(cm)
-    out["confusion"] = cm.tolist()
-    out["labels"] = list(labels)
-    return out
+    return stats.classification_summary(y_true, y_pred, labels)
 
 
 def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path, threads: int = 2,

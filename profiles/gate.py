@@ -113,6 +113,25 @@ def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | N
     checks.append(Check(f"latency per frame, {n} faces, p95", None if frame is None else round(frame, 3),
                         lat.frame_p95_ms, "ms", frame is not None and frame <= lat.frame_p95_ms,
                         "int8 quantization, pruning, or classify fewer faces per frame"))
+    fs = profile.frame
+    if fs.rate_hz:
+        pl = L.get("pipeline") or {}
+        whole = pl.get("total", {}).get("p95_ms")
+        w, h = fs.size
+        checks.append(Check(f"whole frame at {fs.rate_hz:g} Hz ({w}x{h}, {pl.get('detector', fs.detector)}@"
+                            f"{fs.detect_width or w} px, {fs.faces} faces: detect + crop + classify + track + draw), "
+                            f"p95", "not measured" if whole is None else round(whole, 3), round(fs.budget_ms, 3),
+                            "ms", whole is not None and whole <= fs.budget_ms,
+                            "detect at a lower frame.detect_width, detect every k-th frame (ferry-robot "
+                            "--detect-every), or a faster classifier (int8, pruning, no TTA)"
+                            if whole is not None else "only ONNX artifacts run the runtime's frame; export it"))
+        if pl and pl.get("detector") != fs.detector:
+            warnings.append(f"the profile's detector {fs.detector!r} is unavailable on this host's OpenCV; the whole "
+                            f"frame was measured with {pl.get('detector')!r}")
+        if pl and pl.get("detected_mean", fs.faces) < fs.faces:
+            warnings.append(f"the detector found {pl['detected_mean']:.2f} of {fs.faces} pasted faces per frame on "
+                            f"average ({pl.get('faces_source')}); the missed ones were classified from their pasted "
+                            f"boxes, so every frame classified {fs.faces}")
 
     acc = rec.get("accuracy")
     if acc is None:

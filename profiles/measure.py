@@ -200,8 +200,75 @@ def _timed(fn, warmup: int, runs: int, max_seconds: float, min_runs: int, desc: 
     return np.asarray(out)
 
 
+class _TopUp:
+    """The profile's face detector on a composed frame, topped up to ``n`` faces with the pasted boxes it missed, so
+    every timed frame classifies exactly ``n`` faces (the detector's own time and count are what they are)."""
+
+    def __init__(self, det: Any, n: int):
+        self.det, self.n, self.truth, self.found = det, n, [], []
+        self.name = det.name
+
+    def reset(self) -> None:
+        self.det.reset()
+
+    def faces(self, frame: np.ndarray) -> list:
+        return self.det.faces(frame)
+
+    def __call__(self, frame: np.ndarray) -> list:
+        from ferry_robot.detect import Detection, iou
+
+        got = list(self.det(frame))[:self.n]
+        self.found.append(len(got))
+        for box in self.truth:
+            if len(got) >= self.n:
+                break
+            if all(iou(box, d.box) < 0.3 for d in got):
+                got.append(Detection(tuple(int(v) for v in box)))
+        return got
+
+
+def _frame_series(clf: Any, pre: Any, spec: dict[str, Any]) -> dict[str, Any]:
+    """The runtime's whole frame (``ferry_robot.pipeline.Pipeline``: detect, crop, classify N faces, track, draw)
+    on 640x480-like frames composed from FER2013 test faces (noise crops without data), timed per stage."""
+    import cv2
+
+    from ferry_robot.compose import compose_frame, load_faces
+    from ferry_robot.detect import DetectConfig, make_detector
+    from ferry_robot.pipeline import Pipeline
+    from ferry_robot.track import Tracker
+
+    f, cores, n = spec["frame"], spec["cores"], spec["frame"]["faces"]
+    cv2.setNumThreads(cores)
+    (w, h), rng = f["size"], np.random.RandomState(0)
+    faces = [c for c, _, _ in load_faces(spec["data"], "test", per_class=10)] if spec.get("data") else []
+    source = "FER2013 test faces" if len(faces) >= n else "noise crops (no test faces given)"
+    if len(faces) < n:
+        faces = [rng.randint(0, 256, (48, 48)).astype(np.uint8) for _ in range(max(16, n))]
+    side = int(min(140, 0.7 * min(w, h) / np.ceil(np.sqrt(n))))
+    scenes = []
+    for _ in range(6):  # 6 scenes, 10 frames each in turn (a tracker sees a stream, not one still)
+        idx = rng.choice(len(faces), n, replace=False)
+        scenes.append(compose_frame([faces[j] for j in idx], rng, size=(h, w), side=(max(40, side - 40), side)))
+    det = _TopUp(make_detector(DetectConfig(detector=f["detector"], detect_width=f["detect_width"])), n)
+    pipe = Pipeline(clf, pre, det, tracker=Tracker())
+    pipe.warmup((h, w, 3))
+    stages: dict[str, list[float]] = {k: [] for k in ("total", "detect", "preprocess", "classify", "render")}
+    warm = max(1, spec["measure"]["warmup"] // 5)
+    for i in range(warm + f["frames"]):
+        frame, det.truth = scenes[(i // 10) % len(scenes)]
+        res = pipe.process(frame, render=True)
+        if i >= warm:
+            for k in stages:
+                stages[k].append(res.timings_ms[k])
+    found = det.found[-f["frames"]:]
+    return {"samples_ms": stages, "faces": n, "detector": det.name, "detect_width": f["detect_width"],
+            "size": [w, h], "faces_source": source, "detected_mean": float(np.mean(found)),
+            "rate_hz": f["rate_hz"], "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads()}
+
+
 def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
-    """Robot-like process: load the model, time batch 1 and batch N end to end (preprocess + run)."""
+    """Robot-like process: load the model, time batch 1 and batch N end to end (preprocess + run), and — ONNX, with
+    a ``frame`` spec — the runtime's whole frame (detector + N faces + tracking + overlay)."""
     from ferry_robot.preprocess import Preprocess
 
     cores = spec["cores"]
@@ -209,29 +276,24 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     side = spec["crop_size"]
     crops = [rng.integers(0, 256, (side, side), dtype=np.uint8) for _ in range(spec["faces_per_frame"])]
+    mode = spec.get("tta", "none")
+    clf = None
     if spec["kind"] == "onnx":
         import onnxruntime as ort
 
-        from ferry.ort import session_options
+        from ferry_robot.classifier import Classifier
 
         rss_base = _rss_mb()
-        so = session_options(cores)
         t0 = time.perf_counter()
-        sess = ort.InferenceSession(spec["path"], so, providers=["CPUExecutionProvider"])
+        clf = Classifier(spec["path"], spec["labels"], spec.get("output_kind", "logits"), threads=cores,
+                         preprocess=pre, tta=mode)
         load_s = time.perf_counter() - t0
-        name = sess.get_inputs()[0].name
 
-        from ferry_robot import tta as tta_mod
+        def run(batch):  # the robot's classifier: resize, TTA views, one session call, merge, softmax
+            return clf.classify(np.stack([pre.resize(c) for c in batch]))
 
-        mode = spec.get("tta", "none")
-        n_views = tta_mod.N_VIEWS[mode]
-
-        def run(batch):  # the robot's classifier: resize, TTA views, one session call, merge
-            pixels = np.stack([pre.resize(c) for c in batch])
-            v = tta_mod.views(pixels, mode)
-            return tta_mod.merge(sess.run(None, {name: pre.normalize(v.reshape(-1, *v.shape[2:]))})[0], n_views)
-
-        runtime = {"onnxruntime": ort.__version__, "intra_op_num_threads": cores, "providers": sess.get_providers()}
+        runtime = {"onnxruntime": ort.__version__, "intra_op_num_threads": cores,
+                   "providers": clf.session.get_providers()}
     else:
         import torch
 
@@ -246,7 +308,7 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
         from profiles.evaluate import predict
 
         def run(batch):
-            return predict(p, batch, spec.get("tta", "none"))
+            return predict(p, batch, mode)
 
         runtime = {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
     m = spec["measure"]
@@ -256,14 +318,17 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
                    f"latency b{n}")
     x1 = pre(crops[:1])
     only = None
-    if spec["kind"] == "onnx":
-        only = _timed(lambda: sess.run(None, {name: x1}), 10, m["min_runs"], m["max_seconds"], m["min_runs"],
-                      "model only")
+    if clf is not None:
+        only = _timed(lambda: clf.session.run(None, {clf.input_name: x1}), 10, m["min_runs"], m["max_seconds"],
+                      m["min_runs"], "model only")
+    rss_classifier = _rss_mb("VmHWM")
+    pipeline = _frame_series(clf, pre, spec) if clf is not None and spec.get("frame") else None
     # Raw timings only: summarising here would import scipy and inflate the peak RSS we report.
     return {
         "samples_face_ms": one.tolist(), "samples_frame_ms": frame.tolist(),
         "samples_model_only_ms": None if only is None else only.tolist(), "faces": n, "load_s": load_s,
-        "runtime": runtime, "rss_baseline_mb": rss_base, "rss_peak_mb": _rss_mb("VmHWM"), "crop": [side, side],
+        "runtime": runtime, "rss_baseline_mb": rss_base, "rss_classifier_mb": rss_classifier,
+        "rss_peak_mb": _rss_mb("VmHWM"), "crop": [side, side], "pipeline": pipeline,
     }
 
 
@@ -376,9 +441,14 @@ def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta
     rec["labels"] = labels
     timeout = 4 * m.max_seconds + 600
     t0 = time.perf_counter()
+    fs = profile.frame
+    frame_spec = {"rate_hz": fs.rate_hz, "faces": fs.faces, "detector": fs.detector, "detect_width": fs.detect_width,
+                  "size": list(fs.size), "frames": fs.frames} if fs.rate_hz else None
     rec["latency"] = _run_worker("latency", {**base, "crop_size": m.crop_size, "measure": {
         "warmup": m.warmup, "runs": m.runs, "runs_frame": m.runs_frame, "max_seconds": m.max_seconds,
-        "min_runs": m.min_runs}, "faces_per_frame": profile.latency.faces_per_frame}, work_dir, tag, timeout)
+        "min_runs": m.min_runs}, "faces_per_frame": profile.latency.faces_per_frame, "labels": labels,
+        "output_kind": rec.get("io", {}).get("output_kind", "logits"), "frame": frame_spec,
+        "data": None if data_dir is None else str(data_dir)}, work_dir, tag, timeout)
     rec["latency"] = _summarise_latency(rec["latency"], work_dir / f"{tag}.timings.npz")
     rec["rss_peak_mb"] = rec["latency"]["rss_peak_mb"]
     if data_dir is not None:
@@ -390,9 +460,11 @@ def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta
     rec["measure_wall_s"] = time.perf_counter() - t0
     lat = rec["latency"]
     acc = rec.get("accuracy", {})
-    log.info("measure: %s (%s): %.2f MB, face p95 %.2f ms, frame(%d) p95 %.2f ms, RSS %.0f MB%s [%s, %s]",
+    pl = lat.get("pipeline")
+    log.info("measure: %s (%s): %.2f MB, face p95 %.2f ms, frame(%d) p95 %.2f ms%s, RSS %.0f MB%s [%s, %s]",
              art.name, art.stage, rec["size"]["mb"], lat["face"]["p95_ms"], lat["frame"]["faces"],
-             lat["frame"]["p95_ms"], rec["rss_peak_mb"],
+             lat["frame"]["p95_ms"], f", whole frame ({pl['detector']}, {pl['faces']} faces) p95 "
+             f"{pl['total']['p95_ms']:.2f} ms" if pl else "", rec["rss_peak_mb"],
              f", acc {acc['accuracy']:.4f} [98% {acc['ci98_low']:.4f}, {acc['ci98_high']:.4f}] n={acc['n']}"
              if acc else "", lat["host"]["cpu"], ",".join(lat["host"]["isa"]))
     return rec
@@ -408,6 +480,12 @@ def _summarise_latency(raw: dict[str, Any], timings_path: Path) -> dict[str, Any
     raw["face"] = latency_summary(face)
     raw["frame"] = {**latency_summary(frame), "faces": raw.pop("faces")}
     raw["face_model_only"] = latency_summary(np.asarray(only)) if only is not None else None
+    pl = raw.get("pipeline")
+    if pl:
+        samples = pl.pop("samples_ms")
+        raw["pipeline"] = {**{k: latency_summary(np.asarray(v)) for k, v in samples.items()}, **pl}
+        np.savez(timings_path, face=face, frame=frame, model_only=np.asarray(only if only is not None else []),
+                 **{f"pipeline_{k}": np.asarray(v) for k, v in samples.items()})
     raw["timings"] = str(timings_path)
     return raw
 

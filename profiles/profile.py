@@ -13,11 +13,12 @@ from pathlib import Path
 from typing import Any, Optional
 
 from ferry.config import ConfigError, load_toml
+from ferry.hostinfo import ISA_FLAGS
 
 PROFILE_DIR = Path(__file__).parent
 CI_LEVELS = (95, 98)
 RECALL_BOUNDS = ("point", "ci_low", "ci_high")
-KNOWN_ISA = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16", "fma", "f16c", "sse4_2")
+KNOWN_ISA = ISA_FLAGS  # the flags a profile may name: the ones every measurement records
 
 
 class ProfileError(ConfigError):
@@ -93,6 +94,42 @@ class LatencySpec:
         _problems(errors, "latency")
 
 
+DETECTORS = ("yunet", "haar")  # ferry_robot.detect's
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    """The runtime's whole frame, as the robot runs it: detect on the camera frame, crop and classify ``faces``
+    faces (one batch, the artifact's TTA), track, draw the overlay; p95 must fit one frame period."""
+
+    rate_hz: float = 0.0  # frame-rate target: p95 end to end <= 1000 / rate_hz ms; 0 = not checked
+    faces: int = 4  # faces classified per frame (the detector's, topped up with the pasted boxes it missed)
+    detector: str = "yunet"  # "yunet" | "haar"
+    detect_width: int = 320  # the frame is downscaled to this width before detection (0 = full resolution)
+    size: tuple[int, int] = (640, 480)  # camera frame, width x height
+    frames: int = 300  # timed frames (after measure.warmup // 5 untimed ones)
+
+    def __post_init__(self) -> None:
+        errors = []
+        if self.rate_hz < 0:
+            errors.append(f"rate_hz must be >= 0 (0 = not checked), got {self.rate_hz}")
+        if self.faces < 1:
+            errors.append(f"faces must be >= 1, got {self.faces}")
+        if self.detector not in DETECTORS:
+            errors.append(f"detector must be one of {list(DETECTORS)}, got {self.detector!r}")
+        if self.detect_width < 0:
+            errors.append(f"detect_width must be >= 0, got {self.detect_width}")
+        if len(self.size) != 2 or min(self.size) < 160:
+            errors.append(f"size must be [width, height], each >= 160, got {list(self.size)}")
+        if self.frames < 20:
+            errors.append(f"frames must be >= 20 for a p95, got {self.frames}")
+        _problems(errors, "frame")
+
+    @property
+    def budget_ms(self) -> float:
+        return 1000.0 / self.rate_hz if self.rate_hz else float("inf")
+
+
 @dataclass(frozen=True)
 class AccuracySpec:
     ci_level: int = 98  # the CI the floors apply to (Wilson; z98 = 2.33, z95 = 1.96)
@@ -150,6 +187,7 @@ class RobotProfile:
     cpu: CpuSpec = field(default_factory=CpuSpec)
     budget: BudgetSpec = field(default_factory=BudgetSpec)
     latency: LatencySpec = field(default_factory=LatencySpec)
+    frame: FrameSpec = field(default_factory=FrameSpec)
     accuracy: AccuracySpec = field(default_factory=AccuracySpec)
     measure: MeasureSpec = field(default_factory=MeasureSpec)
 

@@ -234,7 +234,10 @@ def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any
         "",
         f"Limits: model files ≤ {p['budget']['model_file_mb']} MB incl. {p['budget']['detector_files_mb']} MB of "
         f"detector files; peak RSS ≤ {p['budget']['ram_mb']} MB; face p95 ≤ {p['latency']['face_p95_ms']} ms; frame "
-        f"({p['latency']['faces_per_frame']} faces) p95 ≤ {p['latency']['frame_p95_ms']} ms; accuracy {level}% "
+        f"({p['latency']['faces_per_frame']} faces) p95 ≤ {p['latency']['frame_p95_ms']} ms; "
+        + (f"whole frame ({p['frame']['faces']} faces, {p['frame']['detector']}) p95 ≤ "
+           f"{1000 / p['frame']['rate_hz']:.1f} ms; " if (p.get("frame") or {}).get("rate_hz") else "")
+        + f"accuracy {level}% "
         f"Wilson lower bound ≥ {p['accuracy']['floor']}; paired drop vs teacher ({level}% upper bound) ≤ "
         f"{p['accuracy']['max_drop_vs_teacher']}; vs parent ≤ {p['accuracy']['max_drop_vs_parent']}; per-class recall "
         f"({p['accuracy']['recall_bound']}) ≥ {p['accuracy']['recall_floor']}.",
@@ -262,6 +265,24 @@ def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any
         lines.append(f"| `{r['name']}` | {L['face']['runs']} | [{L['face']['p95_ci95_low_ms']:.2f}, "
                      f"{L['face']['p95_ci95_high_ms']:.2f}] | {_f(mo and mo['p95_ms'], '.2f')} | "
                      f"{L['frame']['runs']} | {L['load_s']:.2f} | {L['host']['loadavg_1m']} |")
+    fs = p.get("frame") or {}
+    if fs.get("rate_hz"):
+        w, h = fs["size"]
+        lines += ["", f"## Whole frame ({w}×{h}, {fs['faces']} faces, target {fs['rate_hz']:g} Hz = "
+                      f"{1000 / fs['rate_hz']:.1f} ms at p95)", "",
+                  "The runtime's own `Pipeline` on frames composed from test faces: detect on every frame, crop, "
+                  "classify the faces as one batch (with the artifact's TTA), track, draw the overlay. Faces the "
+                  "detector misses are classified from their pasted boxes, so each frame classifies the same number.",
+                  "", "| Model | detector @ width | faces found / frame | detect p95 ms | classify p95 ms | "
+                  "draw p95 ms | total median ms | total p95 ms |", "|---|---|---|---|---|---|---|---|"]
+        for r in report["artifacts"]:
+            pl = (r.get("latency") or {}).get("pipeline")
+            if not pl:
+                continue
+            lines.append(f"| `{r['name']}` | {pl['detector']} @ {pl['detect_width'] or w} | "
+                         f"{pl['detected_mean']:.2f} of {pl['faces']} | {pl['detect']['p95_ms']:.2f} | "
+                         f"{pl['classify']['p95_ms']:.2f} | {pl['render']['p95_ms']:.2f} | "
+                         f"{pl['total']['median_ms']:.2f} | {pl['total']['p95_ms']:.2f} |")
     lines += ["", f"## Per-class recall ({level}% Wilson CI, n per class)", ""]
     labels = None
     for r in report["artifacts"]:

@@ -127,6 +127,11 @@ ram_mb = 512.0
 face_p95_ms = 50.0
 faces_per_frame = 4
 frame_p95_ms = 200.0
+[frame]
+rate_hz = 0.2  # 5 s: a budget no loaded CI host misses (this is not a timing test)
+faces = 4
+detector = "yunet"
+frames = 20
 [accuracy]
 ci_level = 98
 floor = {floor}

@@ -24,6 +24,8 @@ def record(**over):
          "rss_peak_mb": 120.0,
          "latency": {"face": {"p95_ms": 3.0, "median_ms": 2.0, "p99_ms": 4.0},
                      "frame": {"p95_ms": 9.0, "faces": 4},
+                     "pipeline": {"total": {"p95_ms": 20.0, "median_ms": 16.0}, "detector": "yunet", "faces": 4,
+                                  "detected_mean": 4.0, "faces_source": "FER2013 test faces"},
                      "host": {"cpu": "AMD EPYC", "isa": ["avx2", "fma"], "pinned": [0, 1], "loadavg_1m": 0.1}},
          "accuracy": {"n": 3589, "accuracy": 0.66, "ci98_low": 0.641, "ci98_high": 0.679, "ci95_low": 0.645,
                       "ci95_high": 0.675, "per_class": per_class}}
@@ -52,23 +54,25 @@ def test_passing_record():
 
 def test_every_violation_listed_with_observed_limit_and_suggestion():
     r = record(size__mb=160.0, rss_peak_mb=900.0, latency__face__p95_ms=40.0, latency__frame__p95_ms=120.0,
-               accuracy__ci98_low=0.55)
+               latency__pipeline__total__p95_ms=41.0, accuracy__ci98_low=0.55)
     # 6/56 disgust faces: even the upper end of the 98 % CI is below the 0.25 floor (tiago_pp gates on ci_high)
     r["accuracy"]["per_class"]["disgust"].update(recall=6 / 56, ci_low=0.040, ci_high=0.245)
     v = gate.gate(r, TIAGO, pair(-0.05, -0.065), pair(-0.03, -0.04), teacher_expected=True, parent_expected=True)
     assert not v.passed
     bad = {c.check.split(" (")[0]: c for c in v.violations}
     assert set(bad) == {"model file", "peak RSS", "latency per face, batch 1, p95", "latency per frame, 4 faces, p95",
-                        "accuracy 98% CI lower bound", "recall disgust 98% CI ci_high", "paired drop vs teacher",
+                        "whole frame at 30 Hz", "accuracy 98% CI lower bound", "recall disgust 98% CI ci_high", "paired drop vs teacher",
                         "paired drop vs parent"}
-    assert bad["model file"].observed == 160.0 and bad["model file"].limit == pytest.approx(149.07)
+    assert bad["model file"].observed == 160.0 and bad["model file"].limit == pytest.approx(148.84)
     assert bad["latency per face, batch 1, p95"].limit == 15.0
+    assert bad["whole frame at 30 Hz"].limit == pytest.approx(33.333) and bad["whole frame at 30 Hz"].observed == 41.0
+    assert "640x480, yunet@320 px, 4 faces" in bad["whole frame at 30 Hz"].check
     assert bad["paired drop vs teacher"].observed == pytest.approx(0.065)  # upper bound of the drop
     assert bad["paired drop vs teacher"].limit == 0.03
     assert "n=56" in bad["recall disgust 98% CI ci_high"].check
     assert all(c.suggestion for c in v.violations)
     text = v.summary()
-    assert "observed 160 MB, limit 149.1 MB" in text and "quantize" in text
+    assert "observed 160 MB, limit 148.8 MB" in text and "quantize" in text
 
 
 def test_drop_gated_on_upper_bound_not_point():
@@ -86,6 +90,21 @@ def test_missing_inputs_fail_rather_than_pass():
     # a teacher itself (no teacher in its lineage) is not compared with one
     v = gate.gate(record(), TIAGO, None, None, teacher_expected=False)
     assert v.passed
+
+
+def test_whole_frame_budget_is_checked_and_unmeasured_fails():
+    r = record()
+    del r["latency"]["pipeline"]
+    v = gate.gate(r, TIAGO, None, None)
+    assert [(c.check.split(" (")[0], c.observed) for c in v.violations] == [("whole frame at 30 Hz", "not measured")]
+    # a detector that falls back (no cv2.FaceDetectorYN) or misses pasted faces is said, not hidden
+    r = record(latency__pipeline__detector="haar", latency__pipeline__detected_mean=2.5)
+    v = gate.gate(r, TIAGO, None, None)
+    assert v.passed and len(v.warnings) == 2
+    assert any("'yunet' is unavailable" in w for w in v.warnings) and any("2.50 of 4" in w for w in v.warnings)
+    # rate_hz = 0: no frame check at all
+    off = TIAGO.__class__(**{**TIAGO.__dict__, "frame": TIAGO.frame.__class__(rate_hz=0.0)})
+    assert not any(c.check.startswith("whole frame") for c in gate.gate(r, off, None, None).checks)
 
 
 def test_host_warnings_and_isa_limit():
@@ -131,6 +150,12 @@ def test_profile_run_end_to_end(profiled, chain):
     assert q["latency"]["face"]["runs"] >= 40 and q["latency"]["frame"]["faces"] == 4
     assert q["latency"]["host"]["cpu"] and "isa" in q["latency"]["host"]
     assert q["rss_peak_mb"] > q["latency"]["rss_baseline_mb"] > 10
+    pl = q["latency"]["pipeline"]  # the runtime's whole frame: YuNet + 4 faces + tracking + overlay
+    assert pl["faces"] == 4 and pl["total"]["runs"] == 20 and pl["size"] == [640, 480]
+    assert pl["faces_source"] == "FER2013 test faces" and pl["detector"] in ("yunet", "haar")
+    assert pl["total"]["median_ms"] >= pl["detect"]["median_ms"] > 0 and pl["classify"]["median_ms"] > 0
+    whole = [c for c in q["verdict"]["checks"] if c["check"].startswith("whole frame at 0.2 Hz")]
+    assert len(whole) == 1 and whole[0]["ok"] and whole[0]["observed"] == pytest.approx(pl["total"]["p95_ms"], abs=1e-3)
     assert by["fixture_teacher"]["params"] == 126  # from the record
     assert by["fixture_student"]["macs"] == 7 * 46 * 46 * 9 + 7 * 7  # counted from the graph
     assert rep["release_candidate"]["name"] in names
@@ -142,6 +167,7 @@ def test_profile_run_end_to_end(profiled, chain):
     assert (out / "accuracy_vs_size.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / "profile.md").read_text()
     assert "| `fixture_student_int8` | int8 |" in md and "★" in md and "McNemar" in md
+    assert "## Whole frame (640×480, 4 faces, target 0.2 Hz" in md
 
 
 def test_profile_run_fails_when_nothing_passes(tmp_path, chain, fer_dir, capsys):

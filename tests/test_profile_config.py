@@ -14,7 +14,9 @@ def test_shipped_profiles_load():
     assert isinstance(tiago, RobotProfile)
     assert tiago.cpu.cores == 2
     assert tiago.budget.model_file_mb == 150.0
-    assert tiago.budget.classifier_mb == pytest.approx(150.0 - 0.93)
+    assert tiago.budget.classifier_mb == pytest.approx(150.0 - 1.16)  # YuNet + Haar files
+    assert tiago.frame.rate_hz == 30.0 and tiago.frame.budget_ms == pytest.approx(33.33, abs=0.01)
+    assert (tiago.frame.detector, tiago.frame.faces, tiago.frame.size) == ("yunet", 4, (640, 480))
     assert "avx2" in tiago.cpu.isa_required and "avx512_vnni" in tiago.cpu.isa_absent
     assert "lscpu" in tiago.cpu.verify
     assert tiago.accuracy.ci_level == 98 and tiago.accuracy.max_drop_vs_parent == 0.02
@@ -83,3 +85,13 @@ def test_detector_files_must_fit_budget(tmp_path):
 def test_missing_profile_lists_known(tmp_path):
     with pytest.raises(ConfigError, match="tiago_pp"):
         load_profile(tmp_path / "nope.toml")
+
+
+def test_frame_spec_lists_every_bad_value(tmp_path):
+    p = _write(tmp_path, 'name = "x"\n[frame]\nrate_hz = -1.0\nfaces = 0\ndetector = "ssd"\nsize = [64, 48]\n'
+                         'frames = 5\n')
+    with pytest.raises(ConfigError) as e:
+        load_profile(p)
+    msg = str(e.value)
+    for part in ("rate_hz", "faces", "detector", "size", "frames", "frame"):
+        assert part in msg, part
