@@ -39,7 +39,7 @@ def _stage(session: nox.Session, module: str, *defaults: str) -> None:
 
 @nox.session(python=False)
 def tests(session: nox.Session) -> None:
-    """Run the test suite (add -m slow for the end-to-end tests), then the robot runtime's on Python 3.8."""
+    """Run every test, then the robot runtime's on Python 3.8 (``-- -m "not slow"``: the fast set, under a minute)."""
     session.run(_env(session), "-m", "pytest", *session.posargs, external=True, env={"PYTHONHASHSEED": "0"})
     session.notify("robot38")
 

@@ -52,7 +52,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     import pytest
 
     tests = sorted(os.path.join(HERE, f) for f in os.listdir(HERE) if f.startswith("test_robot_") and f.endswith(".py"))
-    return int(pytest.main(["--noconftest", "-p", "no:cacheprovider", "-m", "not slow",
+    return int(pytest.main(["--noconftest", "-p", "no:cacheprovider",  # every runtime test, ROS ones included
                             "--rootdir", REPO, "-c", os.path.join(REPO, "pyproject.toml")] + tests +
                            list(sys.argv[1:] if argv is None else argv)))
 

@@ -63,6 +63,7 @@ def _expected_from_duplicates_txt(path: Path) -> dict[str, int]:
             "cross_split_groups": cross}
 
 
+@pytest.mark.slow
 def test_audit_reproduces_counts_txt_on_real_fer2013(fer2013_dir: Path, fer2013_data: data.FerData) -> None:
     r = audit.audit(fer2013_data, fer2013_dir)
     exp = _expected_from_duplicates_txt(fer2013_dir / "DUPLICATES.txt")

@@ -63,6 +63,7 @@ def bundles(profiled, tmp_path_factory):
     return {"best": best, "int8": int8, "report": report, "out": out}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["best", "int8"])
 def test_independent_evaluator_reproduces_manifest(bundles, fer_dir, which):
     b = bundles[which]

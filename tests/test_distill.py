@@ -106,6 +106,7 @@ def test_cache_for_another_teacher_or_data_set_is_refused(tmp_path: Path) -> Non
         LogitCache.open(c.root, other_data)
 
 
+@pytest.mark.slow
 def test_distill_stage_end_to_end_on_the_embedded_default(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Cached KD produces a student artifact whose lineage names the teacher."""
     from ferry import synthetic
@@ -126,7 +127,7 @@ def test_distill_stage_end_to_end_on_the_embedded_default(tmp_path: Path, monkey
 
 
 _DDP = textwrap.dedent("""
-    import json, sys, numpy as np, torch
+    import json, os, sys, numpy as np, torch
     from ferry_robot.preprocess import Preprocess
     from models import registry
     from optimize import augment, trainer
@@ -137,11 +138,14 @@ _DDP = textwrap.dedent("""
     st = trainer.fit(m, x, y, x[:16], y[:16], Preprocess(), trainer.LoopConfig(epochs=2, batch_size=16,
                      threads=1), augment.AugConfig(), sys.argv[1], fingerprint={})
     w = sum(float(p.sum()) for p in m.parameters())
-    print("RESULT", json.dumps({"rank": torch.distributed.get_rank(), "epoch": st.epoch,
-                                "loss": st.history[-1]["train_loss"], "wsum": w}))
+    rank = torch.distributed.get_rank()
+    # one file per rank: two processes printing to one pipe can lose or merge lines
+    with open(os.path.join(sys.argv[1], "result_%d.json" % rank), "w") as f:
+        json.dump({"rank": rank, "epoch": st.epoch, "loss": st.history[-1]["train_loss"], "wsum": w}, f)
 """)
 
 
+@pytest.mark.slow
 def test_ddp_with_two_processes(tmp_path: Path) -> None:
     import json
     import socket
@@ -156,7 +160,7 @@ def test_ddp_with_two_processes(tmp_path: Path) -> None:
                           "--master_addr", "127.0.0.1", "--master_port", str(port), str(script),
                           str(tmp_path / "w")], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
-    rows = [json.loads(line.split("RESULT ", 1)[1]) for line in out.stdout.splitlines() if "RESULT " in line]
+    rows = [json.loads(f.read_text()) for f in sorted((tmp_path / "w").glob("result_*.json"))]
     assert sorted(r["rank"] for r in rows) == [0, 1]
     assert all(r["epoch"] == 2 for r in rows)
     r0 = next(r for r in rows if r["rank"] == 0)

@@ -18,6 +18,7 @@ def test_embedded_default_is_a_kaggle_layout_with_seven_classes(tmp_path: Path) 
     assert d.images.std() > 10  # faces, not blank frames
 
 
+@pytest.mark.slow
 def test_classes_are_learnable(tmp_path: Path) -> None:
     """A tiny conv net trained for a few seconds separates the drawn expressions far above chance (1/7)."""
     import torch

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import pytest
 import json
 import subprocess
 import sys
@@ -26,6 +27,7 @@ def _tiny(tmp_path: Path) -> Path:
                                                             "surprise", "neutral"]})
 
 
+@pytest.mark.slow
 def test_evaluate_cli_last_line_is_the_json_summary(tmp_path: Path) -> None:
     root = write_kaggle_folder(tmp_path / "fer", test_per_class=3)
     # a test image without a FER2013 prefix is evaluated too

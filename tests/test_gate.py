@@ -136,6 +136,7 @@ def test_ranking_and_pareto():
     assert front == {"b", "c", "d"}  # a is dominated by b (same bound, smaller, same latency)
 
 
+@pytest.mark.slow
 def test_profile_run_end_to_end(profiled, chain):
     assert profiled["rc"] == 0
     rep = profiled["report"]
@@ -170,6 +171,7 @@ def test_profile_run_end_to_end(profiled, chain):
     assert "## Whole frame (640×480, 4 faces, target 0.2 Hz" in md
 
 
+@pytest.mark.slow
 def test_profile_run_fails_when_nothing_passes(tmp_path, chain, fer_dir, capsys):
     prof = write_profile(tmp_path / "strict.toml", floor=0.95)
     rc = run.main([str(chain["student"].path), "--profile", str(prof), "--data", str(fer_dir), "--search",
@@ -183,12 +185,14 @@ def test_profile_run_fails_when_nothing_passes(tmp_path, chain, fer_dir, capsys)
     assert any(c["check"] == "paired drop vs teacher" for c in v["violations"])
 
 
+@pytest.mark.slow
 def test_bad_profile_exits_2(tmp_path, chain):
     p = tmp_path / "bad.toml"
     p.write_text('name = "x"\n[cpu]\ncorez = 2\n')
     assert run.main([str(chain["student"].path), "--profile", str(p), "--out", str(tmp_path / "o")]) == 2
 
 
+@pytest.mark.slow
 def test_broken_artifact_fails_alone(tmp_path, chain, fer_dir):
     """A model that cannot be measured gets a failing verdict naming the error; the others are still measured."""
     from models.artifact import Artifact
@@ -209,6 +213,7 @@ def test_broken_artifact_fails_alone(tmp_path, chain, fer_dir):
     assert "broken" in (out / "profile.md").read_text()
 
 
+@pytest.mark.slow
 def test_profile_under_flip_tta_measures_what_the_robot_runs(tmp_path, chain, fer_dir):
     """--tta flip: accuracy is the flip-averaged prediction (as profiles.evaluate computes it), the record and the
     released manifest say so, and the robot's reader gets the same mode."""

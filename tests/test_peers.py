@@ -396,6 +396,7 @@ def test_real_fer_model_gives_7_softmax_outputs():
     np.testing.assert_allclose(p.sum(1), 1, atol=1e-5)
 
 
+@pytest.mark.slow
 @needs_h5py
 def test_real_fer_model_on_fer2013_subset(fer2013_dir):
     w = _real_weights()
@@ -431,6 +432,7 @@ def test_pairing_refuses_mismatched_sets():
         bench_peers.align_by_keys(a, P(np.array(["a", "a"]), np.array([0, 0]), np.array([0, 0])))
 
 
+@pytest.mark.slow
 @needs_h5py
 def test_bench_peers_end_to_end(tmp_path, peer64, kaggle_folder, capsys):
     from profiles.report import load_peers

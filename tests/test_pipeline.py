@@ -30,6 +30,7 @@ def _tiny_recipe(tmp_path: Path, root: Path) -> Recipe:
     return cfgio.from_dict(Recipe, d)
 
 
+@pytest.mark.slow
 def test_recipe_chains_every_stage_with_lineage(tmp_path: Path) -> None:
     root = synthetic.generate(tmp_path / "emb", train_per_class=10, test_per_class=3)
     arts = run(_tiny_recipe(tmp_path, root))

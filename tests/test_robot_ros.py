@@ -23,7 +23,7 @@ import pytest
 
 from robot_helpers import TINY_BUNDLE, detectable_face, single_face_frame
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.slow]  # a real rosmaster and node processes
 
 try:
     import rospy  # noqa: F401

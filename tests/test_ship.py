@@ -504,6 +504,7 @@ LogLevel ERROR
     log.close()
 
 
+@pytest.mark.slow
 def test_ssh_ship_and_rollback(sshd, tmp_path, two_bundles):
     b1, b2 = two_bundles
     dest = tmp_path / "robot home"  # a space: remote paths must be quoted
@@ -517,6 +518,7 @@ def test_ssh_ship_and_rollback(sshd, tmp_path, two_bundles):
     assert len(status(f"robot:{dest}", cfg)["releases"]) == 2
 
 
+@pytest.mark.slow
 def test_ssh_checksum_mismatch_keeps_previous(sshd, tmp_path, two_bundles, monkeypatch):
     b1, b2 = two_bundles
     dest = tmp_path / "robot"
@@ -536,6 +538,7 @@ def test_ssh_checksum_mismatch_keeps_previous(sshd, tmp_path, two_bundles, monke
     assert sorted(os.listdir(dest / "releases")) == [first["release"]]
 
 
+@pytest.mark.slow
 def test_ssh_wrong_host_key_refused(sshd, tmp_path, two_bundles):
     b1, b2 = two_bundles
     dest = tmp_path / "robot"
@@ -545,6 +548,7 @@ def test_ssh_wrong_host_key_refused(sshd, tmp_path, two_bundles):
     assert current_name(dest) == "fer-one"
 
 
+@pytest.mark.slow
 def test_ssh_kill_mid_transfer_keeps_previous(sshd, tmp_path, two_bundles):
     b1, _ = two_bundles
     big = make_bundle(tmp_path / "big", "fer-big", os.urandom(3_000_000))

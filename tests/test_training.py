@@ -77,6 +77,7 @@ _KILL_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_kill_9_mid_run_loses_at_most_one_epoch(tmp_path: Path) -> None:
     script = tmp_path / "train.py"
     script.write_text(_KILL_SCRIPT)

@@ -96,6 +96,7 @@ def test_ensemble_is_the_weighted_mean_of_probabilities(tmp_path: Path) -> None:
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_evaluate_cli_reports_every_tta_mode_and_ensembles(tmp_path: Path) -> None:
     root = write_kaggle_folder(tmp_path / "fer", test_per_class=3)
     a, b = _tiny(tmp_path, 0, "a"), _tiny(tmp_path, 1, "b")
@@ -115,6 +116,7 @@ def test_evaluate_cli_reports_every_tta_mode_and_ensembles(tmp_path: Path) -> No
     assert r["accuracy"] == r["by_tta"]["flip"]["accuracy"]
 
 
+@pytest.mark.slow
 def test_evaluate_cli_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
     root = write_kaggle_folder(tmp_path / "fer", test_per_class=1)
     ck = _tiny(tmp_path)
