@@ -336,8 +336,8 @@ def alignment(bundle: Any, root: str, per_class: int, threads: int, width: Optio
 
 # ---------------------------------------------------------------------- crop policy
 def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropPolicy], threads: int,
-                detector: str = "haar") -> Dict[str, Any]:
-    faces = load_faces(root, "test", per_class=per_class, seed=3)
+                detector: str = "haar", split: str = "test") -> Dict[str, Any]:
+    faces = load_faces(root, split, per_class=per_class, seed=3)
     pipe = Pipeline.from_bundle(bundle, threads=threads, smooth=False)
     det = make_detector(DetectConfig(detector=detector))
     rng = np.random.RandomState(11)
@@ -362,7 +362,7 @@ def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropP
     mi = np.array([m[0] for m in matched])
     y = labels[mi]
     ref = orig_pred[mi] == y
-    res = {"detector": det.name, "n_faces": len(faces), "n_pasted": n_gt, "n_found": len(matched),
+    res = {"detector": det.name, "split": split, "n_faces": len(faces), "n_pasted": n_gt, "n_found": len(matched),
            "recall": len(matched) / max(1, n_gt),
            "acc_original_all": float((orig_pred == labels).mean()),
            "acc_original_all_ci": wilson(int((orig_pred == labels).sum()), len(labels)),
@@ -516,16 +516,41 @@ def _crop_section(r: Dict[str, Any]) -> List[str]:
                  cp["n_faces"], det, cp["n_found"], cp["n_pasted"], cp["recall"], cp["acc_original_all"],
                  cp["acc_original_found"], lo, hi, cp["n_found"]))
     C.append("")
-    C.append("| margin per side | shift down | accuracy (95 % CI) | Δ vs original crops (paired 95 % CI) |")
-    C.append("|---|---|---|---|")
-    for p in cp["policies"]:
-        C.append("| {:+.2f} | {:+.2f} | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} … {:+.1%}) |".format(
-            p["margin"], p["shift_y"], p["acc"], p["acc_ci"][0], p["acc_ci"][1], p["delta_vs_original"],
-            p["delta_ci"][0], p["delta_ci"][1]))
-    best = max(cp["policies"], key=lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"])))
+    sel = cp.get("select")
+    key = lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"]))  # noqa: E731 (ties: smaller change)
+    chosen = max(sel["policies"], key=key) if sel else None
+    if sel:
+        C.append("")
+        C.append("The policy is **chosen on Training faces** ({} pasted, {} found by {}; the classifier has seen "
+                 "these images, so their absolute accuracy is optimistic — only the differences between policies "
+                 "matter) and reported on the test faces; PublicTest never picks the default.".format(
+                     sel["n_pasted"], sel["n_found"], sel["detector"]))
     C.append("")
-    C.append("Best (ties go to the smaller change): margin {:+.2f}, shift {:+.2f} ({:.1%} vs {:.1%} on the original "
-             "crops).".format(best["margin"], best["shift_y"], best["acc"], cp["acc_original_found"]))
+    head = "| margin per side | shift down | test accuracy (95 % CI) | Δ vs original crops (paired 95 % CI) |"
+    C.append(head + (" Training faces: Δ vs original crops (selection) |" if sel else ""))
+    C.append("|---|---|---|---|" + ("---|" if sel else ""))
+    for i, p in enumerate(cp["policies"]):
+        row = "| {:+.2f} | {:+.2f} | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} … {:+.1%}) |".format(
+            p["margin"], p["shift_y"], p["acc"], p["acc_ci"][0], p["acc_ci"][1], p["delta_vs_original"],
+            p["delta_ci"][0], p["delta_ci"][1])
+        if sel:
+            q = sel["policies"][i]
+            mark = " **← chosen**" if q is chosen else ""
+            row += " {:+.1%} ({:+.1%} … {:+.1%}){} |".format(q["delta_vs_original"], q["delta_ci"][0],
+                                                           q["delta_ci"][1], mark)
+        C.append(row)
+    C.append("")
+    if sel:
+        on_test = next(p for p in cp["policies"] if (p["margin"], p["shift_y"]) == (chosen["margin"],
+                                                                                   chosen["shift_y"]))
+        C.append("Chosen on Training faces (ties go to the smaller change): margin {:+.2f}, shift {:+.2f}; on the "
+                 "test faces it gives {:.1%} against {:.1%} on the original crops.".format(
+                     chosen["margin"], chosen["shift_y"], on_test["acc"], cp["acc_original_found"]))
+    else:
+        best = max(cp["policies"], key=key)
+        C.append("Best on these faces (ties go to the smaller change): margin {:+.2f}, shift {:+.2f} ({:.1%} vs "
+                 "{:.1%} on the original crops).".format(best["margin"], best["shift_y"], best["acc"],
+                                                        cp["acc_original_found"]))
     return C
 
 
@@ -649,15 +674,22 @@ def main(argv: Optional[List[str]] = None) -> int:
     crop_bundle, crop_timing_only = (load_bundle(args.crop_model), False) if args.crop_model else (bundle,
                                                                                                    timing_only)
     report["crop_model_name"] = crop_bundle.name
-    report["crop_model_note"] = json.dumps(crop_bundle.manifest.get("metrics", {}))[:200]
+    m = crop_bundle.manifest.get("metrics", {})
+    tta = (crop_bundle.manifest.get("tta") or {}).get("mode", "none")
+    report["crop_model_note"] = ("PublicTest {:.2%} [98 % CI {:.2%}, {:.2%}] n={} per its manifest, TTA {}".format(
+        m["accuracy"], m["ci98_low"], m["ci98_high"], m["n"], tta) if "ci98_low" in m else
+        json.dumps(m)[:200])
     for flag, key in ((args.crop_policy, "crop_policy"), (args.alignment, "alignment")):
         if flag and crop_timing_only:
             report[key + "_note"] = "the timing-only model is untrained; pass --crop-model with a trained bundle"
             print("{}: skipped — {}".format(key, report[key + "_note"]), file=sys.stderr)
     if args.crop_policy and not crop_timing_only:
         pols = [CropPolicy(margin=m, shift_y=s) for s in args.shifts for m in args.margins]
+        # choose on Training faces, report on PublicTest: the test split never picks the runtime's default
+        select = crop_policy(crop_bundle, root, args.per_class, pols, args.threads, args.crop_detector, "train")
         report["crop_policy"] = crop_policy(crop_bundle, root, args.per_class, pols, args.threads,
-                                            args.crop_detector)
+                                            args.crop_detector, "test")
+        report["crop_policy"]["select"] = select
     if args.alignment and not crop_timing_only:  # YuNet's landmarks are finer at a larger detection width
         report["alignment"] = [alignment(crop_bundle, root, args.per_class, args.threads, w)
                                for w in args.detect_widths]
