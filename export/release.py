@@ -1,7 +1,11 @@
 """``nox -s release``: write the release bundle of the best artifact that passed the profile's gate.
 
 ``python -m export.release [--report reports/profile/profile.json] [--out models/release/fer2013] [--name NAME]
-[--artifact NAME_OR_SHA]``
+[--artifact NAME_OR_SHA] [--current]``
+
+``--current`` then points ``<out's folder>/current`` at the new bundle (atomically, after the bundle loads with the
+runtime's own reader), as ``ferry-robot --model models/release/current`` and ``nox -s ship`` expect; the previous
+bundles stay where they are for rollback.
 
 Best = highest lower bound of the accuracy CI (the profile's level), then the smallest file, then the fastest batch-1
 p95 (``profiles.gate.best``). ``--artifact`` picks a passing artifact by name or sha256 prefix instead. Exits 1 when
@@ -62,12 +66,31 @@ def release(report_path: Path, out_dir: Path, name: str | None = None, which: st
     return out
 
 
+def point_current(bundle: Path) -> Path:
+    """Make ``bundle.parent / "current"`` a relative symlink to ``bundle`` (atomic rename), once the bundle loads
+    with the robot runtime's reader. Returns the link. A ``current`` that is a real folder is refused."""
+    from ferry_robot.bundle import load_bundle
+
+    bundle = Path(bundle)
+    load_bundle(str(bundle))  # BundleError: never point the robot's default at a bundle it cannot load
+    link = bundle.parent / "current"
+    if link.exists() and not link.is_symlink():
+        raise ReleaseError(f"{link} is a folder, not a symlink; move it away to let --current point at {bundle.name}")
+    tmp = bundle.parent / f".current.{bundle.name}.tmp"
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(bundle.name)
+    tmp.replace(link)
+    log.info("release: %s -> %s", link, bundle.name)
+    return link
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ferry-release", description=__doc__.splitlines()[0])
     ap.add_argument("--report", default="reports/profile/profile.json", help="profile.json from profiles.run")
     ap.add_argument("--out", default=DEFAULT_OUT, help="bundle folder to write (replaced atomically)")
     ap.add_argument("--name", help="bundle name (default: the artifact's name)")
     ap.add_argument("--artifact", help="release this passing artifact (name or sha256 prefix) instead of the best")
+    ap.add_argument("--current", action="store_true", help="point <out's folder>/current at the new bundle")
     args = ap.parse_args(argv)
     setup_logging()
     report = Path(args.report)
@@ -76,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         out = release(report, Path(args.out), args.name, args.artifact)
+        if args.current:
+            point_current(out)
     except ReleaseError as e:
         log.error("release: %s", e)
         return 1

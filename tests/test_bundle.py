@@ -144,6 +144,30 @@ def test_release_refuses_failing_and_unknown(bundles, profiled, tmp_path):
         choose(rep)
 
 
+def test_release_current_points_at_the_new_bundle_and_keeps_the_old(bundles, tmp_path, capsys):
+    import shutil
+
+    from export import release as R
+
+    rel = tmp_path / "release"
+    rel.mkdir()
+    shutil.copytree(bundles["best"], rel / "old")
+    assert R.point_current(rel / "old") == rel / "current"
+    assert R.main(["--report", str(bundles["report"]), "--out", str(rel / "new"), "--current"]) == 0
+    assert (rel / "current").is_symlink() and str((rel / "current").readlink()) == "new"  # relative: the repo moves
+    assert (rel / "old" / "manifest.json").exists()  # kept for rollback
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["bundle"] == str(rel / "new")
+    (rel / "broken").mkdir()
+    with pytest.raises(Exception, match="manifest"):
+        R.point_current(rel / "broken")  # a bundle the runtime cannot load never becomes current
+    assert str((rel / "current").readlink()) == "new"
+    folder = tmp_path / "f"
+    shutil.copytree(bundles["best"], folder / "b")
+    (folder / "current").mkdir()
+    with pytest.raises(R.ReleaseError, match="not a symlink"):
+        R.point_current(folder / "b")
+
+
 # ------------------------------------------------------------------------ detector, TTA, the load check at bundle time
 def _chosen(bundles, which="fixture_student_int8"):
     from export.release import choose
