@@ -119,9 +119,9 @@ def paired(ref: Preds, cand: Preds) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------------------- figures
 def accuracy_block(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, Any]:
     """ferry's accuracy record (as ``profiles.measure`` writes it): summary, CIs, per class, macro-F1, confusion."""
-    from profiles.evaluate import summarize
+    from ferry.stats import classification_summary
 
-    out = summarize(y_true, y_pred)
+    out = classification_summary(y_true, y_pred, LABELS)
     cm = np.asarray(out["confusion"])
     out["per_class"] = {}
     for name, r in zip(LABELS, stats.per_class_recall_ci(cm, stats.Z98)):

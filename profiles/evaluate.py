@@ -178,10 +178,6 @@ def load_test_split(data: str | Path):
     raise EvaluateError(f"{p}: neither a FER2013 folder nor a .csv file")
 
 
-def summarize(y_true: np.ndarray, y_pred: np.ndarray, labels: Sequence[str] = LABELS) -> dict:
-    return stats.classification_summary(y_true, y_pred, labels)
-
-
 def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path, threads: int = 2,
              tta: str | Sequence[str] = "none", weights: Sequence[float] | None = None) -> dict:
     """Accuracy of ``artifacts`` (one, or an ensemble) on the test split under each TTA mode in ``tta``."""
@@ -202,7 +198,7 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
     by_tta, first = {}, None
     for m in modes:
         scores = ensemble_scores(preds, data.images, m, weights)
-        r = summarize(data.labels, scores.argmax(1))
+        r = stats.classification_summary(data.labels, scores.argmax(1), LABELS)
         by_tta[m] = {k: r[k] for k in ("n", "accuracy", "ci98_low", "ci98_high", "macro_f1")}
         if first is None:
             first = r

@@ -335,10 +335,10 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
 def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
     """Predict every test image; writes per-item predictions (keys, labels, scores) to spec['preds']."""
     from ferry.data import load_folder
-    from profiles.evaluate import OnnxPredictor, load_predictor, predict, summarize
+    from ferry.stats import Z95, Z98, classification_summary, per_class_recall_ci, wilson_ci
     from ferry_robot import LABELS
     from ferry_robot.preprocess import Preprocess
-    from ferry.stats import Z95, Z98, per_class_recall_ci, wilson_ci
+    from profiles.evaluate import OnnxPredictor, load_predictor, predict
 
     data = load_folder(spec["data"], subdirs=("test",), progress=False)
     cores = spec["cores"]
@@ -361,7 +361,7 @@ def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
     scores = np.concatenate(chunks).astype(np.float32)
     wall = time.perf_counter() - t0
     y_pred = scores.argmax(1)
-    out = summarize(data.labels, y_pred)
+    out = classification_summary(data.labels, y_pred, LABELS)
     cm = np.asarray(out["confusion"])
     out["per_class"] = {name: {**r, "ci95_low": wilson_ci(r["correct"], r["n"], Z95)[0],
                                "ci95_high": wilson_ci(r["correct"], r["n"], Z95)[1]}
@@ -476,16 +476,15 @@ def _summarise_latency(raw: dict[str, Any], timings_path: Path) -> dict[str, Any
     face = np.asarray(raw.pop("samples_face_ms"))
     frame = np.asarray(raw.pop("samples_frame_ms"))
     only = raw.pop("samples_model_only_ms")
-    np.savez(timings_path, face=face, frame=frame, model_only=np.asarray(only if only is not None else []))
+    pl = raw.get("pipeline")
+    stages = {k: np.asarray(v) for k, v in pl.pop("samples_ms").items()} if pl else {}
+    np.savez(timings_path, face=face, frame=frame, model_only=np.asarray(only if only is not None else []),
+             **{f"pipeline_{k}": v for k, v in stages.items()})
     raw["face"] = latency_summary(face)
     raw["frame"] = {**latency_summary(frame), "faces": raw.pop("faces")}
     raw["face_model_only"] = latency_summary(np.asarray(only)) if only is not None else None
-    pl = raw.get("pipeline")
     if pl:
-        samples = pl.pop("samples_ms")
-        raw["pipeline"] = {**{k: latency_summary(np.asarray(v)) for k, v in samples.items()}, **pl}
-        np.savez(timings_path, face=face, frame=frame, model_only=np.asarray(only if only is not None else []),
-                 **{f"pipeline_{k}": np.asarray(v) for k, v in samples.items()})
+        raw["pipeline"] = {**{k: latency_summary(v) for k, v in stages.items()}, **pl}
     raw["timings"] = str(timings_path)
     return raw
 
