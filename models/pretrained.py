@@ -181,6 +181,17 @@ def _first_conv(model: nn.Module) -> str | None:
     return conv + ".weight" if conv is not None else None
 
 
+def zero_head(model: nn.Module, keys: Iterable[str]) -> None:
+    """Zero the replaced head's tensors, as BiT does for transfer (Kolesnikov et al., 2020): the first logits are all
+    0 (loss ln 7) and the backbone's first gradients are 0, so the pretrained features are not pushed around by a
+    random head. timm's own init of a 7-way EfficientNet head (uniform ±1/sqrt(7)) starts at a loss of ~5.6."""
+    params = dict(model.named_parameters())
+    with torch.no_grad():
+        for k in keys:
+            if k in params:
+                params[k].zero_()
+
+
 def fit_state(model: nn.Module, state: dict[str, torch.Tensor], rename: dict[str, str] | None = None,
               unmapped: Iterable[str] = (), where: str = "pretrained") -> dict[str, Any]:
     """Load ``state`` (renamed by ``rename`` when given) into ``model``; the head is re-initialised when it does not
@@ -228,7 +239,8 @@ def fit_state(model: nn.Module, state: dict[str, torch.Tensor], rename: dict[str
     result = model.load_state_dict(fit, strict=False)
     assert not result.unexpected_keys, result.unexpected_keys  # every key in ``fit`` was checked against ``own``
     reinit = [] if head_fits else own_head
-    return {"n_source": len(state), "n_loaded": len(fit), "reinitialised": reinit,
+    zero_head(model, reinit)
+    return {"n_source": len(state), "n_loaded": len(fit), "reinitialised": reinit, "head_init": "zeros" if reinit else "",
             "dropped": [] if head_fits else sorted(head_src), "adapted_to_gray": adapted, "defaulted": defaulted}
 
 

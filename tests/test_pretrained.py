@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 import re
 import sys
 from pathlib import Path
@@ -78,7 +79,10 @@ def test_synthetic_lukemelas_state_dict_maps_every_tensor(luke_file: tuple[Path,
     x = torch.randn(3, 3, 48, 48)
     with torch.no_grad():
         torch.testing.assert_close(dst.forward_features(x), src.forward_features(x))
-        assert dst(x).shape == (3, 7)
+        logits = dst(x)
+        assert logits.shape == (3, 7) and not logits.any()  # zero head: uniform first prediction, loss ln 7
+        loss = torch.nn.functional.cross_entropy(logits, torch.tensor([0, 3, 6]))
+        assert loss.item() == pytest.approx(math.log(7))
 
 
 def test_gray_stem_is_the_rgb_stem_summed(luke_file: tuple[Path, EfficientNet]) -> None:
@@ -205,7 +209,8 @@ def test_user_timm_checkpoint_loads_with_the_head_replaced(tmp_path: Path, suffi
     assert rec["format"] == "timm" and rec["sha256"] == sha256_file(f)
     assert rec["reinitialised"] == ["head.fc.bias", "head.fc.weight"] == rec["dropped"]
     assert rec["n_loaded"] == len(state) - 2
-    assert torch.equal(dst.head.fc.weight, fresh_head)
+    assert rec["head_init"] == "zeros" and fresh_head.abs().sum() > 0
+    assert not dst.head.fc.weight.any() and not dst.head.fc.bias.any()  # the replaced head starts at zero
     torch.testing.assert_close(dst.head.norm.weight, src.head.norm.weight)  # only the classifier is replaced
     x = torch.randn(2, 3, 64, 64)
     with torch.no_grad():
