@@ -1,6 +1,7 @@
 """Evaluate a model artifact (or an ensemble of them) on FER2013's test split, with or without test-time augmentation.
 
-``python -m profiles.evaluate ARTIFACT [ARTIFACT ...] --data DIR|CSV [--tta none,flip,tencrop] [--weights 0.6,0.4]``
+``python -m profiles.evaluate ARTIFACT [ARTIFACT ...] --data DIR|CSV [--tta none,flip,tencrop] [--weights 0.6,0.4]
+[--split test|val] [--choose-weights] [--card OUT.ensemble.json]``
 
 ARTIFACT is a ferry checkpoint (``.safetensors``; checked against its ``.artifact.json`` when one is beside it), an
 ONNX artifact (``.onnx`` with its ``.artifact.json``) or a release bundle folder (``manifest.json`` + ``model.onnx``).
@@ -10,6 +11,13 @@ probabilities (each model under the same TTA), reported as log-probabilities. TT
 robot's own (``ferry_robot.tta``). The last stdout line is one JSON object for the first TTA mode: n, accuracy,
 ci98_low/high (Wilson, z = 2.33), ci95_low/high, normal-approximation CIs, per_class_recall, macro_f1, confusion
 (rows = true class), and ``by_tta`` with the headline figures of every mode asked for.
+
+Ensembles: ``--choose-weights`` picks the members' weights per TTA mode on the validation slice of Training (the
+slice the members' cards were trained beside; PublicTest never chooses), by a grid over the simplex (step 0.05; ties
+go to the lower validation NLL), and reports PublicTest with them. ``--card`` writes the result as an ensemble card
+(``*.ensemble.json``: members by relative path and sha256, weights, TTA, the validation choice, test figures), which
+is itself an ARTIFACT here: ``evaluate models/reference/x.ensemble.json`` re-evaluates it with its weights and TTA.
+``--split val`` evaluates on that validation slice instead of PublicTest.
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Protocol, Sequence
@@ -107,19 +116,67 @@ def log_softmax(x: np.ndarray) -> np.ndarray:
     return z - np.log(np.exp(z).sum(axis=1, keepdims=True))
 
 
+def member_probs(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray, tta: str = "none"
+                 ) -> list[np.ndarray]:
+    """Each member's (N, K) softmax probabilities under ``tta`` (a member that outputs probabilities is kept)."""
+    out = []
+    for p in preds:
+        s = predict(p, crops, tta)
+        out.append(np.exp(log_softmax(s)) if getattr(p, "output_kind", "logits") == "logits" else s)
+    return out
+
+
+def combine(probs: Sequence[np.ndarray], weights: Sequence[float] | None = None) -> np.ndarray:
+    """Log of the weighted mean of the members' probabilities (weights normalised to sum 1)."""
+    w = np.asarray(weights if weights is not None else [1.0] * len(probs), np.float64)
+    w = w / w.sum()
+    mix = sum(wi * pr.astype(np.float64) for wi, pr in zip(w, probs))
+    return np.log(np.clip(mix, 1e-12, None)).astype(np.float32)
+
+
 def ensemble_scores(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray, tta: str = "none",
                     weights: Sequence[float] | None = None) -> np.ndarray:
     """One model: its merged outputs. Several: log of the weighted mean of their softmax probabilities."""
     if len(preds) == 1:
         return predict(preds[0], crops, tta)
-    w = np.asarray(weights if weights is not None else [1.0] * len(preds), np.float64)
-    w = w / w.sum()
-    probs = None
-    for p, wi in zip(preds, w):
-        s = predict(p, crops, tta)
-        pr = np.exp(log_softmax(s)) if getattr(p, "output_kind", "logits") == "logits" else s
-        probs = wi * pr if probs is None else probs + wi * pr
-    return np.log(np.clip(probs, 1e-12, None)).astype(np.float32)
+    return combine(member_probs(preds, crops, tta), weights)
+
+
+def simplex_grid(m: int, step: float = 0.05) -> np.ndarray:
+    """Every weight vector of ``m`` members on a grid of ``step`` that sums to 1, (G, m); each member >= 0."""
+    k = round(1 / step)
+    if m < 1 or abs(k * step - 1) > 1e-9:
+        raise ValueError(f"simplex_grid: need m >= 1 and 1/step an integer, got m={m}, step={step}")
+
+    def parts(n: int, left: int):
+        if n == 1:
+            yield (left,)
+            return
+        for i in range(left + 1):
+            for rest in parts(n - 1, left - i):
+                yield (i, *rest)
+
+    return np.array(list(parts(m, k)), np.float64) / k
+
+
+def choose_weights(probs: Sequence[np.ndarray], labels: np.ndarray, step: float = 0.05) -> dict:
+    """The grid weights with the best accuracy of the combined ``probs`` against ``labels`` (ties: the lower mean
+    NLL, then the first). Returns weights, accuracy, nll, n and how many grid points tied on accuracy."""
+    labels = np.asarray(labels)
+    if not probs or any(len(p) != len(labels) for p in probs):
+        raise ValueError("choose_weights: every member needs one probability row per label")
+    grid = simplex_grid(len(probs), step)
+    stack = np.stack([p.astype(np.float64) for p in probs])  # (m, N, K)
+    true = stack[:, np.arange(len(labels)), labels]  # (m, N): each member's probability of the true class
+    acc, nll = np.empty(len(grid)), np.empty(len(grid))
+    for i in range(0, len(grid), 128):  # (128, N, K) at a time: 5 members on a 0.05 grid are 10,626 points
+        g = grid[i:i + 128]
+        acc[i:i + 128] = (np.einsum("gm,mnk->gnk", g, stack).argmax(2) == labels[None]).mean(1)
+        nll[i:i + 128] = -np.log(np.clip(g @ true, 1e-12, None)).mean(1)
+    best = np.flatnonzero(acc == acc.max())
+    g = int(best[np.argmin(nll[best])])
+    return {"weights": grid[g].tolist(), "accuracy": float(acc[g]), "nll": float(nll[g]), "n": int(len(labels)),
+            "grid_step": step, "ties_on_accuracy": int(best.size)}
 
 
 def _verify_checkpoint(path: Path) -> None:
@@ -178,39 +235,146 @@ def load_test_split(data: str | Path):
     raise EvaluateError(f"{p}: neither a FER2013 folder nor a .csv file")
 
 
+ENSEMBLE_SUFFIX = ".ensemble.json"
+MERGE_ENSEMBLE = "log of the weighted mean of the members' softmax probabilities"
+_SPLIT_KEYS = ("val_fraction", "drop_leaked", "drop_blank", "drop_conflicts", "seed")
+
+
+def read_ensemble_card(path: str | Path) -> tuple[list[Path], list[float], str]:
+    """(member paths, weights, TTA mode) of an ensemble card; every member must exist and match its sha256."""
+    from ferry.io import sha256_file
+
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+        members, weights, tta = d["members"], [float(w) for w in d["weights"]], str(d["tta"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise EvaluateError(f"{path}: not a readable ensemble card ({type(e).__name__}: {e}); it needs members "
+                            f"[{{path, sha256}}], weights and tta — write one with --choose-weights --card") from e
+    if len(members) != len(weights) or len(members) < 2:
+        raise EvaluateError(f"{path}: {len(members)} members and {len(weights)} weights; an ensemble needs >= 2 "
+                            f"members and one weight each")
+    paths, problems = [], []
+    for m in members:
+        p = (path.parent / m["path"]).resolve()
+        if not p.exists():
+            problems.append(f"member {m['path']} is missing (looked for {p})")
+        elif sha256_file(p) != m["sha256"]:
+            problems.append(f"member {m['path']} has changed (sha256 {sha256_file(p)[:12]}… ≠ the card's "
+                            f"{m['sha256'][:12]}…)")
+        paths.append(p)
+    if problems:
+        raise EvaluateError(f"{path}: " + "; ".join(problems) + " — restore the members or re-choose the weights")
+    tta_mod.check_mode(tta)
+    return paths, weights, tta
+
+
+def write_ensemble_card(out: str | Path, result: dict, command: str = "") -> Path:
+    """Write ``result`` (an ensemble's ``evaluate`` with chosen weights) as ``out`` (a ``*.ensemble.json``)."""
+    from ferry.io import sha256_file, write_json_atomic
+
+    out = Path(out)
+    if not out.name.endswith(ENSEMBLE_SUFFIX):
+        raise EvaluateError(f"{out}: an ensemble card's name ends in {ENSEMBLE_SUFFIX}")
+    ens = result["ensemble"]
+    members = [{"path": os.path.relpath(Path(m).resolve(), out.parent.resolve()), "sha256": sha256_file(m)}
+               for m in ens["members"]]
+    card = {"kind": "ensemble", "members": members, "weights": ens["weights"], "tta": result["tta"],
+            "merge": MERGE_ENSEMBLE, "chosen_on": ens.get("chosen_on"), "data_hash": result["data_hash"],
+            "test": {k: result[k] for k in ("n", "accuracy", "ci98_low", "ci98_high", "ci95_low", "ci95_high",
+                                            "macro_f1", "per_class_recall")},
+            "by_tta": result["by_tta"], "command": command}
+    write_json_atomic(out, card)
+    return out
+
+
+def _data_config(pred: Predictor) -> dict | None:
+    card = getattr(pred, "card", None) or {}
+    data = (card.get("config") or {}).get("data")
+    return {k: data[k] for k in _SPLIT_KEYS if k in data} if isinstance(data, dict) else None
+
+
+def load_val_split(data_dir: str | Path, arts: Sequence[str | Path], preds: Sequence[Predictor]):
+    """The validation slice of Training the members were selected on: their cards' data split (val_fraction, drops,
+    seed) must agree; a member without one (ONNX, bundle) takes the training defaults. Returns (images, labels,
+    content_hash, split config)."""
+    from ferry.data import load
+    from ferry.splits import DataConfig, prepare
+
+    cfgs = {str(a): _data_config(p) for a, p in zip(arts, preds)}
+    known = {a: c for a, c in cfgs.items() if c is not None}
+    if len({json.dumps(c, sort_keys=True) for c in known.values()}) > 1:
+        raise EvaluateError("the members were trained on different validation slices, so no one slice is held out "
+                            "from all of them: " + "; ".join(f"{a}: {c}" for a, c in known.items()))
+    cfg = DataConfig(**next(iter(known.values()))) if known else DataConfig()
+    if len(known) < len(cfgs):
+        log.warning("evaluate: %s carry no training data config; the validation slice is %s",
+                    [a for a in cfgs if a not in known], cfg)
+    data = load(data_dir)
+    pre = Preprocess(size=tuple(data.images.shape[1:3]))  # keep the source pixels; each member resizes them itself
+    prep = prepare(cfg, pre, data)
+    return prep.val_x, prep.val_y, data.content_hash, {k: getattr(cfg, k) for k in _SPLIT_KEYS}
+
+
 def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path, threads: int = 2,
-             tta: str | Sequence[str] = "none", weights: Sequence[float] | None = None) -> dict:
-    """Accuracy of ``artifacts`` (one, or an ensemble) on the test split under each TTA mode in ``tta``."""
+             tta: str | Sequence[str] = "none", weights: Sequence[float] | None = None, split: str = "test",
+             choose: bool = False, grid_step: float = 0.05) -> dict:
+    """Accuracy of ``artifacts`` (one, an ensemble, or an ensemble card) on the test split (or ``split="val"``)
+    under each TTA mode in ``tta``; ``choose`` picks an ensemble's weights per mode on the validation slice."""
     arts = [artifacts] if isinstance(artifacts, (str, Path)) else list(artifacts)
     modes = [tta] if isinstance(tta, str) else list(tta)
     for m in modes:
         if m != "auto":
             tta_mod.check_mode(m)
+    if split not in ("test", "val"):
+        raise EvaluateError(f"split must be 'test' or 'val', got {split!r}")
+    card_tta = None
+    if len(arts) == 1 and str(arts[0]).endswith(ENSEMBLE_SUFFIX):
+        card = arts[0]
+        arts, card_weights, card_tta = read_ensemble_card(card)
+        weights = card_weights if weights is None else weights
+        log.info("evaluate: ensemble card %s: %d members, weights %s, tta %s", card, len(arts), card_weights, card_tta)
     if weights is not None and len(weights) != len(arts):
         raise EvaluateError(f"--weights has {len(weights)} values for {len(arts)} artifacts")
-    data = load_test_split(data_dir)
+    if choose and (len(arts) < 2 or weights is not None):
+        raise EvaluateError("--choose-weights needs an ensemble (>= 2 artifacts) and no --weights")
     preds = [load_predictor(a, threads) for a in arts]
-    own = getattr(preds[0], "tta", "none")  # "auto": a release bundle's own TTA, else none
+    own = card_tta or getattr(preds[0], "tta", "none")  # "auto": a card's or a release bundle's own TTA, else none
     modes = list(dict.fromkeys(own if m == "auto" else m for m in modes))
     for a, p in zip(arts, preds):
         if tuple(p.labels) != tuple(LABELS):
             raise EvaluateError(f"{a}: label order {p.labels} differs from FER2013's {LABELS}")
-    by_tta, first = {}, None
+    val = load_val_split(data_dir, arts, preds) if (choose or split == "val") else None
+    if split == "val":
+        images, labels, content_hash = val[0], val[1], val[2]
+    else:
+        data = load_test_split(data_dir)
+        images, labels, content_hash = data.images, data.labels, data.content_hash
+    by_tta, chosen, first = {}, {}, None
     for m in modes:
-        scores = ensemble_scores(preds, data.images, m, weights)
-        r = stats.classification_summary(data.labels, scores.argmax(1), LABELS)
+        w = weights
+        if choose:
+            chosen[m] = choose_weights(member_probs(preds, val[0], m), val[1], grid_step)
+            w = chosen[m]["weights"]
+            log.info("evaluate: tta=%s: weights %s chosen on the validation slice (n=%d, accuracy %.4f)", m,
+                     w, chosen[m]["n"], chosen[m]["accuracy"])
+        scores = predict(preds[0], images, m) if len(preds) == 1 else combine(member_probs(preds, images, m), w)
+        r = stats.classification_summary(labels, scores.argmax(1), LABELS)
         by_tta[m] = {k: r[k] for k in ("n", "accuracy", "ci98_low", "ci98_high", "macro_f1")}
+        if choose:
+            by_tta[m]["weights"] = w
         if first is None:
-            first = r
+            first, first_w = r, w
             first["tta"] = m
-            first["_scores"] = scores
-    out = {k: v for k, v in first.items() if k != "_scores"}
+    out = dict(first)
     out.update(artifact=str(arts[0]) if len(arts) == 1 else [str(a) for a in arts], data=str(data_dir),
-               data_hash=data.content_hash, by_tta=by_tta, tta_merge=tta_mod.MERGE)
+               split=split, data_hash=content_hash, by_tta=by_tta, tta_merge=tta_mod.MERGE)
     if len(arts) > 1:
-        w = np.asarray(weights if weights is not None else [1.0] * len(arts), np.float64)
+        w = np.asarray(first_w if first_w is not None else [1.0] * len(arts), np.float64)
         out["ensemble"] = {"members": [str(a) for a in arts], "weights": (w / w.sum()).tolist(),
-                           "merge": "log of the weighted mean of the members' softmax probabilities"}
+                           "merge": MERGE_ENSEMBLE}
+        if choose:
+            out["ensemble"]["chosen_on"] = {"split": "val", **val[3], **chosen[modes[0]]}
     return out
 
 
@@ -234,6 +398,11 @@ def main(argv: list[str] | None = None) -> int:
                                                   f"(a release bundle's own, else none); the first is the headline, "
                                                   f"every one is in by_tta (default auto)")
     ap.add_argument("--weights", type=_floats, help="ensemble weights, comma-separated (default: equal)")
+    ap.add_argument("--split", choices=("test", "val"), default="test",
+                    help="test = PublicTest (default); val = the validation slice of Training the models chose on")
+    ap.add_argument("--choose-weights", action="store_true",
+                    help="ensemble: choose the weights per TTA mode on the validation slice, report test with them")
+    ap.add_argument("--card", help="with --choose-weights: write the ensemble card (NAME.ensemble.json) here")
     args = ap.parse_args(argv)
     from ferry.config import setup_logging
 
@@ -247,14 +416,19 @@ def main(argv: list[str] | None = None) -> int:
     data = resolve_data_dir(args.data)
     if data is None:
         ap.error("no dataset: pass --data DIR (or the Kaggle CSV) or set FER2013_DIR")
+    if args.card and not (args.choose_weights and args.split == "test"):
+        ap.error("--card needs --choose-weights (weights chosen on the validation slice) and the test split")
     try:
-        r = evaluate(args.artifact, data, args.threads, modes, args.weights)
+        r = evaluate(args.artifact, data, args.threads, modes, args.weights, args.split, args.choose_weights)
+        if args.card:
+            cmd = "python -m profiles.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
+            log.info("evaluate: ensemble card %s", write_ensemble_card(args.card, r, cmd))
     except (EvaluateError, DataError, ContractError, ValueError, OSError) as e:
         print(f"ferry-evaluate: error: {e}", file=sys.stderr)
         return 2
     for m, s in r["by_tta"].items():
-        log.info("evaluate: %s on %s, tta=%s: accuracy %.4f [98%% CI %.4f, %.4f] n=%d", r["artifact"], data, m,
-                 s["accuracy"], s["ci98_low"], s["ci98_high"], s["n"])
+        log.info("evaluate: %s on %s (%s), tta=%s: accuracy %.4f [98%% CI %.4f, %.4f] n=%d", r["artifact"], data,
+                 r["split"], m, s["accuracy"], s["ci98_low"], s["ci98_high"], s["n"])
     print(json.dumps(r))
     return 0
 

@@ -1,0 +1,113 @@
+"""Ensembles in profiles.evaluate: weights chosen on the validation slice, the ensemble card, the val split."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ferry.data import load
+from ferry.splits import DataConfig, prepare
+from ferry_robot.preprocess import Preprocess
+from models import checkpoint, registry
+from profiles import evaluate
+from tests.conftest import write_kaggle_folder
+
+LABELS = ["angry", "disgust", "fear", "happy", "sad", "surprise", "neutral"]
+
+
+def _tiny(tmp_path: Path, seed: int, name: str, data: dict | None = None) -> Path:
+    torch.manual_seed(seed)
+    m = registry.build("fer_vgg", widths=(4, 8), depth=1).eval()
+    card = {"arch": "fer_vgg", "model_kwargs": {"widths": [4, 8], "depth": 1}, "num_classes": 7, "in_chans": 1,
+            "preprocessing": Preprocess().to_dict(), "labels": LABELS}
+    if data is not None:
+        card["config"] = {"data": data}
+    return checkpoint.save_model(tmp_path / f"{name}.safetensors", m, card)
+
+
+def test_simplex_grid_covers_the_simplex_once() -> None:
+    np.testing.assert_allclose(evaluate.simplex_grid(2, 0.5), [[0, 1], [0.5, 0.5], [1, 0]])
+    g = evaluate.simplex_grid(3, 0.05)
+    assert g.shape == (math.comb(22, 2), 3) and len({tuple(r) for r in g.round(6)}) == len(g)
+    np.testing.assert_allclose(g.sum(1), 1.0)
+    assert (g >= 0).all()
+    with pytest.raises(ValueError, match="1/step"):
+        evaluate.simplex_grid(2, 0.3)
+
+
+def test_choose_weights_by_hand() -> None:
+    # labels (0, 1); member A is right on face 0 only, B on face 1 only. With weight a on A the mix is right on face 0
+    # iff 0.85a + 0.4(1-a) > 0.5 (a > 2/9) and on face 1 iff 0.4a + 0.7(1-a) > 0.5 (a < 2/3): accuracy 1 on the
+    # grid points 0.25 ... 0.65 (9 ties). NLL -[log(0.4 + 0.45a) + log(0.7 - 0.3a)]/2 falls until a = 0.72, so among
+    # the ties a = 0.65 has the lowest NLL.
+    a = np.array([[0.85, 0.15], [0.6, 0.4]])
+    b = np.array([[0.4, 0.6], [0.3, 0.7]])
+    r = evaluate.choose_weights([a, b], np.array([0, 1]), 0.05)
+    assert r["weights"] == pytest.approx([0.65, 0.35]) and r["accuracy"] == 1.0 and r["ties_on_accuracy"] == 9
+    assert r["nll"] == pytest.approx(-(math.log(0.4 + 0.45 * 0.65) + math.log(0.7 - 0.3 * 0.65)) / 2)
+    assert r["n"] == 2
+    # one member alone is never better than the mix here; a member that is always right takes all the weight
+    r1 = evaluate.choose_weights([np.array([[0.8, 0.2], [0.3, 0.7]]), b], np.array([0, 1]), 0.05)
+    assert r1["weights"] == pytest.approx([1.0, 0.0])
+    with pytest.raises(ValueError, match="one probability row per label"):
+        evaluate.choose_weights([a, b[:1]], np.array([0, 1]))
+
+
+def test_val_split_is_the_training_slice_the_cards_name(tmp_path: Path) -> None:
+    root = write_kaggle_folder(tmp_path / "fer", per_class={c: 10 for c in LABELS}, test_per_class=2)
+    cfg = {"val_fraction": 0.2, "drop_leaked": False, "drop_blank": True, "drop_conflicts": False, "seed": 3}
+    a, b = _tiny(tmp_path, 0, "a", cfg), _tiny(tmp_path, 1, "b", cfg)
+    r = evaluate.evaluate([a], root, tta="none", split="val")
+    want = prepare(DataConfig(**cfg), Preprocess(), load(root))
+    assert r["split"] == "val" and r["n"] == len(want.val_y) == 14
+    pred = evaluate.load_predictor(a)
+    assert r["accuracy"] == pytest.approx(float((pred.predict_logits(want.val_x).argmax(1) == want.val_y).mean()))
+    # members trained beside different slices have no common held-out slice
+    c = _tiny(tmp_path, 2, "c", {**cfg, "seed": 4})
+    with pytest.raises(evaluate.EvaluateError, match="different validation slices"):
+        evaluate.evaluate([a, c], root, split="val")
+    with pytest.raises(evaluate.EvaluateError, match="needs an ensemble"):
+        evaluate.evaluate([a], root, choose=True)
+    with pytest.raises(evaluate.EvaluateError, match="needs an ensemble"):
+        evaluate.evaluate([a, b], root, weights=[1, 1], choose=True)
+
+
+def test_chosen_weights_card_round_trip(tmp_path: Path) -> None:
+    root = write_kaggle_folder(tmp_path / "fer", per_class={c: 10 for c in LABELS}, test_per_class=3)
+    cfg = {"val_fraction": 0.2, "drop_leaked": True, "drop_blank": True, "drop_conflicts": False, "seed": 0}
+    a, b = _tiny(tmp_path, 0, "a", cfg), _tiny(tmp_path, 1, "b", cfg)
+    r = evaluate.evaluate([a, b], root, tta=["flip", "none"], choose=True)
+    # the weights are the validation slice's best, recomputed here from the members' own probabilities
+    prep = prepare(DataConfig(**cfg), Preprocess(), load(root))
+    preds = [evaluate.load_predictor(a), evaluate.load_predictor(b)]
+    for mode in ("flip", "none"):
+        want = evaluate.choose_weights(evaluate.member_probs(preds, prep.val_x, mode), prep.val_y)
+        assert r["by_tta"][mode]["weights"] == pytest.approx(want["weights"])
+        test_acc = float((evaluate.combine(evaluate.member_probs(preds, prep.test_x, mode), want["weights"])
+                          .argmax(1) == prep.test_y).mean())
+        assert r["by_tta"][mode]["accuracy"] == pytest.approx(test_acc)
+    chosen = r["ensemble"]["chosen_on"]
+    assert chosen["split"] == "val" and chosen["n"] == len(prep.val_y) and chosen["seed"] == 0
+    assert r["ensemble"]["weights"] == pytest.approx(r["by_tta"]["flip"]["weights"])
+
+    card = evaluate.write_ensemble_card(tmp_path / "cards" / "ab.ensemble.json", r, "cmd")
+    d = json.loads(card.read_text())
+    assert [m["path"] for m in d["members"]] == ["../a.safetensors", "../b.safetensors"]
+    assert d["tta"] == "flip" and d["test"]["accuracy"] == r["accuracy"]
+    again = evaluate.evaluate(card, root, tta="auto")  # the card's own weights and TTA
+    assert again["tta"] == "flip" and again["accuracy"] == r["accuracy"]
+    assert again["ensemble"]["weights"] == pytest.approx(d["weights"])
+
+    with pytest.raises(evaluate.EvaluateError, match="ends in .ensemble.json"):
+        evaluate.write_ensemble_card(tmp_path / "ab.json", r)
+    _tiny(tmp_path, 5, "b", cfg)  # member b is retrained in place: the card no longer describes it
+    with pytest.raises(evaluate.EvaluateError, match=r"member \.\./b\.safetensors has changed"):
+        evaluate.evaluate(card, root)
+    b.unlink()
+    with pytest.raises(evaluate.EvaluateError, match=r"member \.\./b\.safetensors is missing"):
+        evaluate.evaluate(card, root)
