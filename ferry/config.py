@@ -36,6 +36,15 @@ def from_dict(cls: type[T], d: dict[str, Any], where: str = "config", base: Any 
         raise ConfigError(f"{where}: unknown key(s) {unknown} for {cls.__name__}; allowed: {sorted(fields)}")
     hints = typing.get_type_hints(cls)
     kwargs = {}
+    # A field that belongs to another (``RESET_WITH = {"arch": ("model_kwargs",)}``) falls back to the class's own
+    # default when the table changes its owner but does not give it: a default student's fer_vgg widths are not a
+    # MobileNet's arguments.
+    for owner, dependents in getattr(cls, "RESET_WITH", {}).items():
+        if base is not None and owner in d and d[owner] != getattr(base, owner):
+            for dep in dependents:
+                if dep not in d:
+                    f = fields[dep]
+                    kwargs[dep] = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
     for k, v in d.items():
         t = hints[k]
         if dataclasses.is_dataclass(t):

@@ -11,7 +11,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -40,6 +40,9 @@ class ModelConfig:
     mean: float | None = None  # None = the registry's default for the arch (timm's pretrained cfg for timm nets)
     std: float | None = None
     pretrained: str = ""  # package weight "efficientnet-lite0".."-lite2", or a local .safetensors/.pth state_dict
+
+    # a recipe that changes arch without giving model_kwargs gets {} (the new arch's own), not the old arch's kwargs
+    RESET_WITH: ClassVar[dict[str, tuple[str, ...]]] = {"arch": ("model_kwargs",)}
 
     def __post_init__(self) -> None:
         registry.spec(self.arch)  # raises KeyError listing the registered names

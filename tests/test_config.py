@@ -58,6 +58,18 @@ def test_partial_nested_table_keeps_the_parents_defaults() -> None:
     assert cfg.student.model_kwargs == default.student.model_kwargs  # not ModelConfig's own empty default
 
 
+def test_changing_the_arch_drops_the_old_archs_model_kwargs() -> None:
+    from optimize.distill import DistillConfig
+
+    cfg = cfgio.from_dict(DistillConfig, {"student": {"arch": "mobilenetv3_small_100"}})
+    assert cfg.student.arch == "mobilenetv3_small_100" and cfg.student.model_kwargs == {}
+    cfg.student.build()  # timm accepts it (the fer_vgg widths made it raise)
+    same = cfgio.from_dict(DistillConfig, {"student": {"arch": "fer_vgg"}})  # the same arch keeps its kwargs
+    assert same.student.model_kwargs == DistillConfig().student.model_kwargs
+    given = cfgio.from_dict(DistillConfig, {"student": {"arch": "fer_resnet", "model_kwargs": {"widths": [8, 16]}}})
+    assert given.student.model_kwargs == {"widths": [8, 16]}
+
+
 # ------------------------------------------------------------------------ reading files
 @pytest.mark.parametrize("make, fragment", [
     (lambda d: d / "nope.toml", "nope.toml: no such file"),
