@@ -97,13 +97,19 @@ class OnnxPredictor(_Base):
 
 
 def predict(pred: Predictor, crops: Sequence[np.ndarray] | np.ndarray, tta: str = "none",
-            batch_size: int = 256) -> np.ndarray:
-    """Merged (N, K) outputs of ``pred`` on face crops under a TTA mode (resize -> views -> normalise -> merge)."""
+            batch_size: int = 256, desc: str | None = None) -> np.ndarray:
+    """Merged (N, K) outputs of ``pred`` on face crops under a TTA mode (resize -> views -> normalise -> merge);
+    ``desc`` shows a progress bar (stderr) under that name."""
     tta_mod.check_mode(tta)
     pre = pred.preprocess
     n_views = tta_mod.N_VIEWS[tta]
     out = []
-    for i in range(0, len(crops), batch_size):
+    starts = range(0, len(crops), batch_size)
+    if desc is not None:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc=desc, unit="batch", leave=False)
+    for i in starts:
         pixels = np.stack([pre.resize(c) for c in crops[i:i + batch_size]])
         views = tta_mod.views(pixels, tta)  # (V, n, h, w)
         x = pre.normalize(views.reshape(-1, *views.shape[2:]))
@@ -116,12 +122,13 @@ def log_softmax(x: np.ndarray) -> np.ndarray:
     return z - np.log(np.exp(z).sum(axis=1, keepdims=True))
 
 
-def member_probs(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray, tta: str = "none"
-                 ) -> list[np.ndarray]:
-    """Each member's (N, K) softmax probabilities under ``tta`` (a member that outputs probabilities is kept)."""
+def member_probs(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray, tta: str = "none",
+                 desc: str | None = None) -> list[np.ndarray]:
+    """Each member's (N, K) softmax probabilities under ``tta`` (a member that outputs probabilities is kept);
+    ``desc``: a progress bar per member."""
     out = []
-    for p in preds:
-        s = predict(p, crops, tta)
+    for j, p in enumerate(preds):
+        s = predict(p, crops, tta, desc=None if desc is None else f"{desc} [{j + 1}/{len(preds)}]")
         out.append(np.exp(log_softmax(s)) if getattr(p, "output_kind", "logits") == "logits" else s)
     return out
 
@@ -354,11 +361,12 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
     for m in modes:
         w = weights
         if choose:
-            chosen[m] = choose_weights(member_probs(preds, val[0], m), val[1], grid_step)
+            chosen[m] = choose_weights(member_probs(preds, val[0], m, desc=f"val {m}"), val[1], grid_step)
             w = chosen[m]["weights"]
             log.info("evaluate: tta=%s: weights %s chosen on the validation slice (n=%d, accuracy %.4f)", m,
                      w, chosen[m]["n"], chosen[m]["accuracy"])
-        scores = predict(preds[0], images, m) if len(preds) == 1 else combine(member_probs(preds, images, m), w)
+        scores = (predict(preds[0], images, m, desc=f"{split} {m}") if len(preds) == 1
+                  else combine(member_probs(preds, images, m, desc=f"{split} {m}"), w))
         r = stats.classification_summary(labels, scores.argmax(1), LABELS)
         by_tta[m] = {k: r[k] for k in ("n", "accuracy", "ci98_low", "ci98_high", "macro_f1")}
         if choose:
