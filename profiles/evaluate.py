@@ -266,9 +266,8 @@ def read_ensemble_card(path: str | Path) -> tuple[list[Path], list[float], str]:
         p = (path.parent / m["path"]).resolve()
         if not p.exists():
             problems.append(f"member {m['path']} is missing (looked for {p})")
-        elif sha256_file(p) != m["sha256"]:
-            problems.append(f"member {m['path']} has changed (sha256 {sha256_file(p)[:12]}… ≠ the card's "
-                            f"{m['sha256'][:12]}…)")
+        elif (got := sha256_file(p)) != m["sha256"]:
+            problems.append(f"member {m['path']} has changed (sha256 {got[:12]}… ≠ the card's {m['sha256'][:12]}…)")
         paths.append(p)
     if problems:
         raise EvaluateError(f"{path}: " + "; ".join(problems) + " — restore the members or re-choose the weights")
@@ -345,6 +344,9 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
         raise EvaluateError(f"--weights has {len(weights)} values for {len(arts)} artifacts")
     if choose and (len(arts) < 2 or weights is not None):
         raise EvaluateError("--choose-weights needs an ensemble (>= 2 artifacts) and no --weights")
+    if choose and split == "val":
+        raise EvaluateError("--choose-weights chooses on the validation slice and reports the test split; with "
+                            "--split val it would report the slice it chose on — drop --split val")
     preds = [load_predictor(a, threads) for a in arts]
     own = card_tta or getattr(preds[0], "tta", "none")  # "auto": a card's or a release bundle's own TTA, else none
     modes = list(dict.fromkeys(own if m == "auto" else m for m in modes))

@@ -75,6 +75,8 @@ def test_val_split_is_the_training_slice_the_cards_name(tmp_path: Path) -> None:
         evaluate.evaluate([a], root, choose=True)
     with pytest.raises(evaluate.EvaluateError, match="needs an ensemble"):
         evaluate.evaluate([a, b], root, weights=[1, 1], choose=True)
+    with pytest.raises(evaluate.EvaluateError, match="would report the slice it chose on"):
+        evaluate.evaluate([a, b], root, split="val", choose=True)
 
 
 def test_chosen_weights_card_round_trip(tmp_path: Path) -> None:
