@@ -142,11 +142,11 @@ def combine(probs: Sequence[np.ndarray], weights: Sequence[float] | None = None)
 
 
 def ensemble_scores(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray, tta: str = "none",
-                    weights: Sequence[float] | None = None) -> np.ndarray:
+                    weights: Sequence[float] | None = None, desc: str | None = None) -> np.ndarray:
     """One model: its merged outputs. Several: log of the weighted mean of their softmax probabilities."""
     if len(preds) == 1:
-        return predict(preds[0], crops, tta)
-    return combine(member_probs(preds, crops, tta), weights)
+        return predict(preds[0], crops, tta, desc=desc)
+    return combine(member_probs(preds, crops, tta, desc), weights)
 
 
 def simplex_grid(m: int, step: float = 0.05) -> np.ndarray:
@@ -367,8 +367,7 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
             w = chosen[m]["weights"]
             log.info("evaluate: tta=%s: weights %s chosen on the validation slice (n=%d, accuracy %.4f)", m,
                      w, chosen[m]["n"], chosen[m]["accuracy"])
-        scores = (predict(preds[0], images, m, desc=f"{split} {m}") if len(preds) == 1
-                  else combine(member_probs(preds, images, m, desc=f"{split} {m}"), w))
+        scores = ensemble_scores(preds, images, m, w, desc=f"{split} {m}")
         r = stats.classification_summary(labels, scores.argmax(1), LABELS)
         by_tta[m] = {k: r[k] for k in ("n", "accuracy", "ci98_low", "ci98_high", "macro_f1")}
         if choose:
