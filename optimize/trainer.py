@@ -171,21 +171,66 @@ def _unflatten_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Te
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
 
 
+# Each file of a resume state stays under this many bytes of tensors, so a run's work/ folder can be committed
+# (the project keeps every committed file <= 25 MB) and continued in the next session: an AdamW state is 3x the
+# model (weights + two moments), 34 MB for a 2.8 M-parameter net. The rest goes into part files beside it.
+RESUME_PART_BYTES = 24_000_000
+
+
+def _stem(path: Path) -> str:
+    return path.name[: -len(".safetensors")] if path.name.endswith(".safetensors") else path.name
+
+
+def _part_names(path: Path, state: TrainState, n: int) -> list[str]:
+    return [f"{_stem(path)}.e{state.epoch:04d}.part{i + 1}.safetensors" for i in range(n)]
+
+
 def save_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer, state: TrainState,
-                extra: dict[str, Any]) -> None:
-    tensors = {f"model.{k}": v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+                extra: dict[str, Any], part_bytes: int | None = None) -> None:
+    """Write the resume state: ``path`` (metadata, RNG, the model and as many optimizer tensors as fit) plus, when
+    it would pass ``part_bytes`` (default ``RESUME_PART_BYTES``), part files ``<stem>.e<epoch>.partN.safetensors``
+    beside it. Parts are written first and ``path`` last, each atomically, so a crash leaves the previous state
+    whole; parts of earlier epochs are removed once the new ``path`` is in place."""
+    path = Path(path)
+    limit = part_bytes or RESUME_PART_BYTES
+    tensors = {"rng.torch": torch.get_rng_state()}
+    tensors.update({f"model.{k}": v.detach().contiguous().cpu() for k, v in model.state_dict().items()})
     opt_t, opt_meta = _flatten_optimizer(opt)
     tensors.update(opt_t)
-    tensors["rng.torch"] = torch.get_rng_state()
-    meta = {"state": state.__dict__, "optimizer": opt_meta, "extra": extra}
+    groups: list[list[str]] = [[]]
+    size = 0
+    for k, v in tensors.items():
+        nbytes = v.numel() * v.element_size()
+        if groups[-1] and size + nbytes > limit:
+            groups.append([])
+            size = 0
+        groups[-1].append(k)
+        size += nbytes
+    names = _part_names(path, state, len(groups) - 1)
+    for name, keys in zip(names, groups[1:]):
+        with atomic_path(path.parent / name) as tmp:
+            save_file({k: tensors[k] for k in keys}, str(tmp))
+    meta = {"state": state.__dict__, "optimizer": opt_meta, "extra": extra, "parts": names}
     with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata={"ferry_resume": json.dumps(meta)})
+        save_file({k: tensors[k] for k in groups[0]}, str(tmp), metadata={"ferry_resume": json.dumps(meta)})
+    for old in path.parent.glob(f"{_stem(path)}.e*.part*.safetensors"):
+        if old.name not in names:
+            old.unlink(missing_ok=True)
 
 
 def load_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer) -> tuple[TrainState, dict[str, Any]]:
+    path = Path(path)
     with safe_open(str(path), framework="pt") as f:
         meta = json.loads(f.metadata()["ferry_resume"])
         tensors = {k: f.get_tensor(k) for k in f.keys()}
+    for name in meta.get("parts", []):
+        part = path.parent / name
+        if not part.exists():
+            raise RuntimeError(f"{path}: its part {name} is missing (a resume state is {path.name} and every "
+                               f"part it names: {meta['parts']}); copy them all into {path.parent}, or delete "
+                               f"{path.name} to start afresh")
+        with safe_open(str(part), framework="pt") as f:
+            tensors.update({k: f.get_tensor(k) for k in f.keys()})
     model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
     _unflatten_optimizer(opt, {k: v for k, v in tensors.items() if k.startswith("opt.")}, meta["optimizer"])
     torch.set_rng_state(tensors["rng.torch"])

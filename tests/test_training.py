@@ -50,6 +50,38 @@ def test_resume_continues_from_the_last_epoch_and_matches_an_uninterrupted_run(t
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
 
 
+def test_resume_state_in_parts_each_under_the_limit_resumes_exactly(tmp_path: Path, monkeypatch) -> None:
+    """A resume state larger than RESUME_PART_BYTES is split into part files (so a run's work/ folder can be
+    committed and continued next session); resuming from the parts is bit-identical to an uninterrupted run."""
+    from safetensors import safe_open
+
+    limit = 2000  # bytes of tensors per file; the torch RNG state (~5 kB) is over it and gets a file to itself
+    monkeypatch.setattr(trainer, "RESUME_PART_BYTES", limit)
+    full, _ = _fit(tmp_path / "full", 3)
+    _fit(tmp_path / "resumed", 3, max_run=1)
+    work = tmp_path / "resumed"
+    parts = sorted(work.glob("resume.e*.part*.safetensors"))
+    assert len(parts) >= 2 and all(".e0001." in p.name for p in parts)
+    for f in [work / "resume.safetensors", *parts]:
+        with safe_open(str(f), framework="pt") as st:
+            sizes = [st.get_tensor(k).numel() * st.get_tensor(k).element_size() for k in st.keys()]
+        assert sum(sizes) <= limit or len(sizes) == 1, (f.name, sizes)
+    with safe_open(str(work / "resume.safetensors"), framework="pt") as st:
+        assert json.loads(st.metadata()["ferry_resume"])["parts"] == [p.name for p in parts]
+
+    missing = parts[-1].read_bytes()
+    parts[-1].unlink()
+    with pytest.raises(RuntimeError, match=f"its part {parts[-1].name} is missing"):
+        _fit(work, 3)
+    parts[-1].write_bytes(missing)
+    resumed, st = _fit(work, 3)
+    assert st.epoch == 3
+    left = sorted(work.glob("resume.e*.part*.safetensors"))
+    assert left and all(".e0003." in p.name for p in left)  # earlier epochs' parts are gone
+    for (k, a), (_, b) in zip(full.state_dict().items(), resumed.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
+
+
 def test_resume_refuses_a_different_run(tmp_path: Path) -> None:
     _fit(tmp_path / "w", 2, max_run=1)
     torch.manual_seed(0)
