@@ -1,14 +1,15 @@
 """Evaluate a model artifact (or an ensemble of them) on FER2013's test split, with or without test-time augmentation.
 
 ``python -m profiles.evaluate ARTIFACT [ARTIFACT ...] --data DIR|CSV [--tta none,flip,tencrop] [--weights 0.6,0.4]
-[--split test|val] [--choose-weights] [--card OUT.ensemble.json]``
+[--split test|val] [--choose-weights] [--member-tta MODES|choose] [--card OUT.ensemble.json] [--no-cache]``
 
 ARTIFACT is a ferry checkpoint (``.safetensors``; checked against its ``.artifact.json`` when one is beside it), an
 ONNX artifact (``.onnx`` with its ``.artifact.json``) or a release bundle folder (``manifest.json`` + ``model.onnx``).
 Data: a Kaggle-layout folder (every image under ``test/``, whatever its file-name prefix) or the Kaggle CSV (its
 ``PublicTest`` rows). Several artifacts are evaluated as an ensemble: the weighted mean of their softmax
-probabilities (each model under the same TTA), reported as log-probabilities. TTA views and their merge are the
-robot's own (``ferry_robot.tta``). The last stdout line is one JSON object for the first TTA mode: n, accuracy,
+probabilities (each model under the same TTA unless ``--member-tta``), reported as log-probabilities. TTA views and
+their merge are the robot's own (``ferry_robot.tta``). The last stdout line is one JSON object for the first TTA
+mode: n, accuracy,
 ci98_low/high (Wilson, z = 2.33), ci95_low/high, normal-approximation CIs, per_class_recall, macro_f1, confusion
 (rows = true class), and ``by_tta`` with the headline figures of every mode asked for.
 
@@ -17,7 +18,11 @@ slice the members' cards were trained beside; PublicTest never chooses), by a gr
 go to the lower validation NLL), and reports PublicTest with them. ``--card`` writes the result as an ensemble card
 (``*.ensemble.json``: members by relative path and sha256, weights, TTA, the validation choice, test figures), which
 is itself an ARTIFACT here: ``evaluate models/reference/x.ensemble.json`` re-evaluates it with its weights and TTA.
-``--split val`` evaluates on that validation slice instead of PublicTest.
+``--split val`` evaluates on that validation slice instead of PublicTest. ``--member-tta tencrop,flip`` gives each
+member its own TTA mode; ``--member-tta choose --choose-weights --tta tencrop,flip,none`` picks a mode per member on
+the validation slice as well (coordinate ascent from the best uniform mode), reported as ``per-member``. Members'
+probabilities are cached on disk per model file, TTA mode and faces (``--cache-dir``, ``--no-cache``), so a second
+ensemble of the same members costs no model runs.
 """
 
 from __future__ import annotations
@@ -68,6 +73,7 @@ class TorchPredictor(_Base):
     def __init__(self, path: Path):
         from models.checkpoint import load_model
 
+        self.model_file = Path(path)
         self.model, self.card = load_model(path)
         self.preprocess = Preprocess.from_dict(self.card["preprocessing"])
         self.labels = tuple(self.card.get("labels", LABELS))
@@ -84,6 +90,7 @@ class OnnxPredictor(_Base):
                  output_kind: str = "logits"):
         from ferry.ort import session
 
+        self.model_file = Path(model_path)
         self.session = session(model_path, threads)
         self.input_name = self.session.get_inputs()[0].name
         self.preprocess = preprocess
@@ -122,15 +129,79 @@ def log_softmax(x: np.ndarray) -> np.ndarray:
     return z - np.log(np.exp(z).sum(axis=1, keepdims=True))
 
 
-def member_probs(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray, tta: str = "none",
-                 desc: str | None = None) -> list[np.ndarray]:
-    """Each member's (N, K) softmax probabilities under ``tta`` (a member that outputs probabilities is kept);
-    ``desc``: a progress bar per member."""
-    out = []
-    for j, p in enumerate(preds):
-        s = predict(p, crops, tta, desc=None if desc is None else f"{desc} [{j + 1}/{len(preds)}]")
-        out.append(np.exp(log_softmax(s)) if getattr(p, "output_kind", "logits") == "logits" else s)
-    return out
+class ProbCache:
+    """Members' softmax probabilities on disk, one ``.npy`` per (model file, preprocessing, TTA mode, images): an
+    ensemble search re-scores its members without running them again. ``root=None`` disables it."""
+
+    FORMAT = "ferry.probs/1"
+
+    def __init__(self, root: str | Path | None):
+        self.root = Path(root) if root is not None else None
+        self._images: dict[int, tuple[object, str]] = {}  # id -> (the array, its hash): held so no id is reused
+
+    def _images_key(self, crops: Sequence[np.ndarray] | np.ndarray) -> str:
+        import hashlib
+
+        if id(crops) not in self._images:  # one hash per array per run (the same faces are asked for per member)
+            h = hashlib.sha256()
+            for c in crops if not isinstance(crops, np.ndarray) else (crops,):
+                a = np.ascontiguousarray(c)
+                h.update(f"{a.shape}{a.dtype}".encode())
+                h.update(a.tobytes())
+            self._images[id(crops)] = (crops, h.hexdigest())
+        return self._images[id(crops)][1]
+
+    def path(self, pred: Predictor, crops: Sequence[np.ndarray] | np.ndarray, tta: str) -> Path | None:
+        model = getattr(pred, "sha256", None)
+        if self.root is None or model is None:
+            return None
+        import hashlib
+
+        meta = {"format": self.FORMAT, "model": model, "preprocessing": pred.preprocess.to_dict(), "tta": tta,
+                "output_kind": getattr(pred, "output_kind", "logits"), "images": self._images_key(crops)}
+        return self.root / (hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:32] + ".npy")
+
+    def probs(self, pred: Predictor, crops: Sequence[np.ndarray] | np.ndarray, tta: str,
+              desc: str | None = None) -> np.ndarray:
+        """``pred``'s (N, K) probabilities under ``tta``: from disk when cached, else computed and stored."""
+        where = self.path(pred, crops, tta)
+        if where is not None and where.exists():
+            try:
+                got = np.load(where)
+                if got.shape == (len(crops), len(pred.labels)):
+                    return got
+            except (OSError, ValueError):
+                pass
+            log.warning("evaluate: ignoring a damaged probability cache entry %s", where)
+        s = predict(pred, crops, tta, desc=desc)
+        out = (np.exp(log_softmax(s)) if getattr(pred, "output_kind", "logits") == "logits" else s).astype(np.float32)
+        if where is not None:
+            from ferry.io import atomic_path
+
+            where.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(where) as tmp, open(tmp, "wb") as f:
+                np.save(f, out)
+        return out
+
+
+def _per_member(tta: str | Sequence[str], m: int) -> list[str]:
+    """One TTA mode per member: a single mode for all, or a list of ``m``."""
+    ttas = [tta] * m if isinstance(tta, str) else list(tta)
+    if len(ttas) != m:
+        raise EvaluateError(f"{len(ttas)} member TTA modes for {m} members (give one mode per member)")
+    for t in ttas:
+        tta_mod.check_mode(t)
+    return ttas
+
+
+def member_probs(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray,
+                 tta: str | Sequence[str] = "none", desc: str | None = None,
+                 cache: ProbCache | None = None) -> list[np.ndarray]:
+    """Each member's (N, K) softmax probabilities under ``tta`` (one mode for all, or one per member; a member that
+    outputs probabilities is kept); ``desc``: a progress bar per member; ``cache``: reuse probabilities on disk."""
+    cache = cache or ProbCache(None)
+    return [cache.probs(p, crops, t, None if desc is None else f"{desc} [{j + 1}/{len(preds)}]")
+            for j, (p, t) in enumerate(zip(preds, _per_member(tta, len(preds))))]
 
 
 def combine(probs: Sequence[np.ndarray], weights: Sequence[float] | None = None) -> np.ndarray:
@@ -141,12 +212,17 @@ def combine(probs: Sequence[np.ndarray], weights: Sequence[float] | None = None)
     return np.log(np.clip(mix, 1e-12, None)).astype(np.float32)
 
 
-def ensemble_scores(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray, tta: str = "none",
-                    weights: Sequence[float] | None = None, desc: str | None = None) -> np.ndarray:
-    """One model: its merged outputs. Several: log of the weighted mean of their softmax probabilities."""
+def ensemble_scores(preds: Sequence[Predictor], crops: Sequence[np.ndarray] | np.ndarray,
+                    tta: str | Sequence[str] = "none", weights: Sequence[float] | None = None,
+                    desc: str | None = None, cache: ProbCache | None = None) -> np.ndarray:
+    """One model: its merged outputs (with an enabled ``cache``: its cached log-probabilities, the same argmax).
+    Several: log of the weighted mean of their softmax probabilities (``tta``: one mode for all members or one per
+    member)."""
+    if len(preds) == 1 and (cache is None or cache.root is None):
+        return predict(preds[0], crops, _per_member(tta, 1)[0], desc=desc)
     if len(preds) == 1:
-        return predict(preds[0], crops, tta, desc=desc)
-    return combine(member_probs(preds, crops, tta, desc), weights)
+        return np.log(np.clip(member_probs(preds, crops, tta, desc, cache)[0], 1e-12, None))
+    return combine(member_probs(preds, crops, tta, desc, cache), weights)
 
 
 def simplex_grid(m: int, step: float = 0.05) -> np.ndarray:
@@ -174,16 +250,52 @@ def choose_weights(probs: Sequence[np.ndarray], labels: np.ndarray, step: float 
         raise ValueError("choose_weights: every member needs one probability row per label")
     grid = simplex_grid(len(probs), step)
     stack = np.stack([p.astype(np.float64) for p in probs])  # (m, N, K)
-    true = stack[:, np.arange(len(labels)), labels]  # (m, N): each member's probability of the true class
+    n, k = stack.shape[1:]
+    flat = stack.reshape(len(probs), n * k)
+    true = stack[:, np.arange(n), labels]  # (m, N): each member's probability of the true class
     acc, nll = np.empty(len(grid)), np.empty(len(grid))
-    for i in range(0, len(grid), 128):  # (128, N, K) at a time: 5 members on a 0.05 grid are 10,626 points
+    for i in range(0, len(grid), 128):  # (128, N, K) at a time: 6 members on a 0.05 grid are 53,130 points
         g = grid[i:i + 128]
-        acc[i:i + 128] = (np.einsum("gm,mnk->gnk", g, stack).argmax(2) == labels[None]).mean(1)
+        acc[i:i + 128] = ((g @ flat).reshape(len(g), n, k).argmax(2) == labels[None]).mean(1)
         nll[i:i + 128] = -np.log(np.clip(g @ true, 1e-12, None)).mean(1)
     best = np.flatnonzero(acc == acc.max())
     g = int(best[np.argmin(nll[best])])
     return {"weights": grid[g].tolist(), "accuracy": float(acc[g]), "nll": float(nll[g]), "n": int(len(labels)),
             "grid_step": step, "ties_on_accuracy": int(best.size)}
+
+
+def choose_member_tta(val_probs: dict[str, list[np.ndarray]], labels: np.ndarray, step: float = 0.05,
+                      max_passes: int = 3) -> dict:
+    """A TTA mode per member and the weights with it, chosen on validation probabilities ``val_probs[mode][member]``
+    by coordinate ascent: start from the best single mode for all members, then change one member's mode at a time
+    while the chosen weights' (accuracy, -NLL) strictly improves. The result is never worse on the validation slice
+    than the best uniform mode. Returns ``choose_weights``'s fields plus member_tta, uniform (each mode's own choice)
+    and steps (the changes made)."""
+    modes = list(val_probs)
+    if not modes:
+        raise ValueError("choose_member_tta: no TTA modes")
+    m = len(val_probs[modes[0]])
+
+    def score(r: dict) -> tuple[float, float]:
+        return r["accuracy"], -r["nll"]
+
+    uniform = {t: choose_weights(val_probs[t], labels, step) for t in modes}
+    start = max(modes, key=lambda t: score(uniform[t]))
+    assign, cur, steps = [start] * m, uniform[start], []
+    for _ in range(max_passes):
+        changed = False
+        for j in range(m):
+            for t in modes:
+                if t == assign[j]:
+                    continue
+                cand = [*assign[:j], t, *assign[j + 1:]]
+                r = choose_weights([val_probs[cand[i]][i] for i in range(m)], labels, step)
+                if score(r) > score(cur):
+                    assign, cur, changed = cand, r, True
+                    steps.append({"member": j, "tta": t, "accuracy": r["accuracy"], "nll": r["nll"]})
+        if not changed:
+            break
+    return {**cur, "member_tta": assign, "uniform": uniform, "steps": steps}
 
 
 def _verify_checkpoint(path: Path) -> None:
@@ -199,8 +311,16 @@ def _verify_checkpoint(path: Path) -> None:
 
 
 def load_predictor(path: str | Path, threads: int = 2) -> Predictor:
-    """A predictor for a checkpoint, an ONNX artifact or a release bundle folder."""
-    path = Path(path)
+    """A predictor for a checkpoint, an ONNX artifact or a release bundle folder (``sha256``: its model file's,
+    which keys the probability cache)."""
+    from ferry.io import sha256_file
+
+    pred = _load_predictor(Path(path), threads)
+    pred.sha256 = sha256_file(pred.model_file)
+    return pred
+
+
+def _load_predictor(path: Path, threads: int) -> Predictor:
     if not path.exists():
         raise EvaluateError(f"{path}: no such file or folder (a .safetensors checkpoint, an .onnx artifact or a "
                             f"release bundle folder)")
@@ -243,21 +363,26 @@ def load_test_split(data: str | Path):
 
 
 ENSEMBLE_SUFFIX = ".ensemble.json"
+PER_MEMBER = "per-member"  # the by_tta / card name of an ensemble whose members each have their own TTA mode
 MERGE_ENSEMBLE = "log of the weighted mean of the members' softmax probabilities"
 _SPLIT_KEYS = ("val_fraction", "drop_leaked", "drop_blank", "drop_conflicts", "seed")
 
 
-def read_ensemble_card(path: str | Path) -> tuple[list[Path], list[float], str]:
-    """(member paths, weights, TTA mode) of an ensemble card; every member must exist and match its sha256."""
+def read_ensemble_card(path: str | Path) -> tuple[list[Path], list[float], str | list[str]]:
+    """(member paths, weights, TTA) of an ensemble card — TTA one mode, or one per member when the card's ``tta`` is
+    ``per-member``; every member must exist and match its sha256."""
     from ferry.io import sha256_file
 
     path = Path(path)
     try:
         d = json.loads(path.read_text())
         members, weights, tta = d["members"], [float(w) for w in d["weights"]], str(d["tta"])
+        if tta == PER_MEMBER:
+            tta = [str(m["tta"]) for m in members]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise EvaluateError(f"{path}: not a readable ensemble card ({type(e).__name__}: {e}); it needs members "
-                            f"[{{path, sha256}}], weights and tta — write one with --choose-weights --card") from e
+                            f"[{{path, sha256}}] (and each member's tta when tta is {PER_MEMBER!r}), weights and tta "
+                            f"— write one with --choose-weights --card") from e
     if len(members) != len(weights) or len(members) < 2:
         raise EvaluateError(f"{path}: {len(members)} members and {len(weights)} weights; an ensemble needs >= 2 "
                             f"members and one weight each")
@@ -271,12 +396,16 @@ def read_ensemble_card(path: str | Path) -> tuple[list[Path], list[float], str]:
         paths.append(p)
     if problems:
         raise EvaluateError(f"{path}: " + "; ".join(problems) + " — restore the members or re-choose the weights")
-    tta_mod.check_mode(tta)
+    try:
+        _per_member(tta, len(members))
+    except ValueError as e:
+        raise EvaluateError(f"{path}: {e}") from e
     return paths, weights, tta
 
 
 def write_ensemble_card(out: str | Path, result: dict, command: str = "") -> Path:
-    """Write ``result`` (an ensemble's ``evaluate`` with chosen weights) as ``out`` (a ``*.ensemble.json``)."""
+    """Write ``result`` (an ensemble's ``evaluate`` with chosen weights) as ``out`` (a ``*.ensemble.json``); with
+    a per-member TTA each member carries its own ``tta``."""
     from ferry.io import sha256_file, write_json_atomic
 
     out = Path(out)
@@ -285,6 +414,8 @@ def write_ensemble_card(out: str | Path, result: dict, command: str = "") -> Pat
     ens = result["ensemble"]
     members = [{"path": os.path.relpath(Path(m).resolve(), out.parent.resolve()), "sha256": sha256_file(m)}
                for m in ens["members"]]
+    for m, t in zip(members, result.get("member_tta") or ()):
+        m["tta"] = t
     card = {"kind": "ensemble", "members": members, "weights": ens["weights"], "tta": result["tta"],
             "merge": MERGE_ENSEMBLE, "chosen_on": ens.get("chosen_on"), "data_hash": result["data_hash"],
             "test": {k: result[k] for k in ("n", "accuracy", "ci98_low", "ci98_high", "ci95_low", "ci95_high",
@@ -322,11 +453,19 @@ def load_val_split(data_dir: str | Path, arts: Sequence[str | Path], preds: Sequ
     return prep.val_x, prep.val_y, data.content_hash, {k: getattr(cfg, k) for k in _SPLIT_KEYS}
 
 
+def _label(spec: str | tuple[str, ...]) -> str:
+    return spec if isinstance(spec, str) else PER_MEMBER
+
+
 def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path, threads: int = 2,
              tta: str | Sequence[str] = "none", weights: Sequence[float] | None = None, split: str = "test",
-             choose: bool = False, grid_step: float = 0.05) -> dict:
+             choose: bool = False, grid_step: float = 0.05, member_tta: str | Sequence[str] | None = None,
+             cache: ProbCache | None = None) -> dict:
     """Accuracy of ``artifacts`` (one, an ensemble, or an ensemble card) on the test split (or ``split="val"``)
-    under each TTA mode in ``tta``; ``choose`` picks an ensemble's weights per mode on the validation slice."""
+    under each TTA mode in ``tta``; ``choose`` picks an ensemble's weights per mode on the validation slice.
+    ``member_tta``: one TTA mode per member (evaluated instead of ``tta``), or ``"choose"`` (with ``choose``): a mode
+    per member picked on the validation slice among ``tta``'s modes (``choose_member_tta``), reported as
+    ``per-member`` before the uniform modes. ``cache``: members' probabilities on disk (``ProbCache``)."""
     arts = [artifacts] if isinstance(artifacts, (str, Path)) else list(artifacts)
     modes = [tta] if isinstance(tta, str) else list(tta)
     for m in modes:
@@ -347,34 +486,67 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
     if choose and split == "val":
         raise EvaluateError("--choose-weights chooses on the validation slice and reports the test split; with "
                             "--split val it would report the slice it chose on — drop --split val")
+    choose_tta = isinstance(member_tta, str) and member_tta == "choose"
+    if choose_tta and not choose:
+        raise EvaluateError("--member-tta choose picks the members' modes on the validation slice: it needs "
+                            "--choose-weights")
+    if member_tta is not None and not choose_tta:
+        member_tta = _per_member([member_tta] if isinstance(member_tta, str) else member_tta, len(arts))
     preds = [load_predictor(a, threads) for a in arts]
-    own = card_tta or getattr(preds[0], "tta", "none")  # "auto": a card's or a release bundle's own TTA, else none
-    modes = list(dict.fromkeys(own if m == "auto" else m for m in modes))
     for a, p in zip(arts, preds):
         if tuple(p.labels) != tuple(LABELS):
             raise EvaluateError(f"{a}: label order {p.labels} differs from FER2013's {LABELS}")
+    own = card_tta or getattr(preds[0], "tta", "none")  # "auto": a card's or a release bundle's own TTA, else none
+    own = own if isinstance(own, str) else tuple(own)
+    specs: list[str | tuple[str, ...]] = list(dict.fromkeys(own if m == "auto" else m for m in modes))
+    if isinstance(member_tta, list):
+        specs = [tuple(member_tta)]
+    if choose_tta and any(not isinstance(s, str) for s in specs):
+        raise EvaluateError("--member-tta choose picks among uniform modes: pass them with --tta (e.g. "
+                            "tencrop,flip,none), not a card's per-member TTA")
+    cache = cache or ProbCache(None)
     val = load_val_split(data_dir, arts, preds) if (choose or split == "val") else None
     if split == "val":
         images, labels, content_hash = val[0], val[1], val[2]
     else:
         data = load_test_split(data_dir)
         images, labels, content_hash = data.images, data.labels, data.content_hash
-    by_tta, chosen, first = {}, {}, None
-    for m in modes:
-        w = weights
+    chosen: dict[str, dict] = {}
+    if choose_tta:
+        val_probs = {m: member_probs(preds, val[0], m, desc=f"val {m}", cache=cache) for m in specs}
+        picked = choose_member_tta(val_probs, val[1], grid_step)
+        log.info("evaluate: member TTA %s, weights %s chosen on the validation slice (n=%d, accuracy %.4f)",
+                 picked["member_tta"], picked["weights"], picked["n"], picked["accuracy"])
+        chosen.update(picked["uniform"])
+        if len(set(picked["member_tta"])) > 1:
+            specs = [tuple(picked["member_tta"]), *specs]
+            chosen[PER_MEMBER] = picked
+        else:  # no member gained from another mode: the headline is the best uniform mode
+            specs = [picked["member_tta"][0], *(m for m in specs if m != picked["member_tta"][0])]
+            chosen[specs[0]] = picked  # the same weights, with the search's record
+    by_tta, first = {}, None
+    for spec in specs:
+        name, w = _label(spec), weights
         if choose:
-            chosen[m] = choose_weights(member_probs(preds, val[0], m, desc=f"val {m}"), val[1], grid_step)
-            w = chosen[m]["weights"]
-            log.info("evaluate: tta=%s: weights %s chosen on the validation slice (n=%d, accuracy %.4f)", m,
-                     w, chosen[m]["n"], chosen[m]["accuracy"])
-        scores = ensemble_scores(preds, images, m, w, desc=f"{split} {m}")
+            if name not in chosen:
+                chosen[name] = choose_weights(member_probs(preds, val[0], spec, desc=f"val {name}", cache=cache),
+                                              val[1], grid_step)
+            w = chosen[name]["weights"]
+            log.info("evaluate: tta=%s: weights %s chosen on the validation slice (n=%d, accuracy %.4f)", name,
+                     w, chosen[name]["n"], chosen[name]["accuracy"])
+        scores = ensemble_scores(preds, images, spec if isinstance(spec, str) else list(spec), w,
+                                 desc=f"{split} {name}", cache=cache)
         r = stats.classification_summary(labels, scores.argmax(1), LABELS)
-        by_tta[m] = {k: r[k] for k in ("n", "accuracy", "ci98_low", "ci98_high", "macro_f1")}
+        by_tta[name] = {k: r[k] for k in ("n", "accuracy", "ci98_low", "ci98_high", "macro_f1")}
+        if not isinstance(spec, str):
+            by_tta[name]["member_tta"] = list(spec)
         if choose:
-            by_tta[m]["weights"] = w
+            by_tta[name]["weights"] = w
         if first is None:
             first, first_w = r, w
-            first["tta"] = m
+            first["tta"] = name
+            if not isinstance(spec, str):
+                first["member_tta"] = list(spec)
     out = dict(first)
     out.update(artifact=str(arts[0]) if len(arts) == 1 else [str(a) for a in arts], data=str(data_dir),
                split=split, data_hash=content_hash, by_tta=by_tta, tta_merge=tta_mod.MERGE)
@@ -383,7 +555,7 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
         out["ensemble"] = {"members": [str(a) for a in arts], "weights": (w / w.sum()).tolist(),
                            "merge": MERGE_ENSEMBLE}
         if choose:
-            out["ensemble"]["chosen_on"] = {"split": "val", **val[3], **chosen[modes[0]]}
+            out["ensemble"]["chosen_on"] = {"split": "val", **val[3], **chosen[out["tta"]]}
     return out
 
 
@@ -411,7 +583,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="test = PublicTest (default); val = the validation slice of Training the models chose on")
     ap.add_argument("--choose-weights", action="store_true",
                     help="ensemble: choose the weights per TTA mode on the validation slice, report test with them")
+    ap.add_argument("--member-tta", help="ensemble: one TTA mode per member, comma-separated (evaluated instead of "
+                                         "--tta), or 'choose' (with --choose-weights): a mode per member picked on "
+                                         "the validation slice among --tta's modes")
     ap.add_argument("--card", help="with --choose-weights: write the ensemble card (NAME.ensemble.json) here")
+    ap.add_argument("--cache-dir", help="members' probabilities per model file, TTA and faces, reused by later runs "
+                                        "(default $FERRY_CACHE_DIR/probs, i.e. ~/.cache/ferry/probs)")
+    ap.add_argument("--no-cache", action="store_true", help="do not read or write the probability cache")
     args = ap.parse_args(argv)
     from ferry.config import setup_logging
 
@@ -427,8 +605,22 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("no dataset: pass --data DIR (or the Kaggle CSV) or set FER2013_DIR")
     if args.card and not (args.choose_weights and args.split == "test"):
         ap.error("--card needs --choose-weights (weights chosen on the validation slice) and the test split")
+    member_tta = None
+    if args.member_tta:
+        member_tta = "choose" if args.member_tta.strip() == "choose" else \
+            [m.strip() for m in args.member_tta.split(",") if m.strip()]
+        bad = [m for m in ([] if member_tta == "choose" else member_tta) if m not in tta_mod.MODES]
+        if bad:
+            ap.error(f"--member-tta: unknown mode(s) {bad}; choose from {list(tta_mod.MODES)} or 'choose'")
+    if args.no_cache:
+        cache = ProbCache(None)
+    else:
+        from ferry.data import default_cache_dir
+
+        cache = ProbCache(args.cache_dir or default_cache_dir() / "probs")
     try:
-        r = evaluate(args.artifact, data, args.threads, modes, args.weights, args.split, args.choose_weights)
+        r = evaluate(args.artifact, data, args.threads, modes, args.weights, args.split, args.choose_weights,
+                     member_tta=member_tta, cache=cache)
         if args.card:
             cmd = "python -m profiles.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
             log.info("evaluate: ensemble card %s", write_ensemble_card(args.card, r, cmd))

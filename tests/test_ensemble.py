@@ -113,3 +113,102 @@ def test_chosen_weights_card_round_trip(tmp_path: Path) -> None:
     b.unlink()
     with pytest.raises(evaluate.EvaluateError, match=r"member \.\./b\.safetensors is missing"):
         evaluate.evaluate(card, root)
+
+
+def test_prob_cache_reuses_members_and_keys_on_model_tta_and_faces(tmp_path: Path, monkeypatch) -> None:
+    a, b = _tiny(tmp_path, 0, "a"), _tiny(tmp_path, 1, "b")
+    pa, pb = evaluate.load_predictor(a), evaluate.load_predictor(b)
+    faces = np.random.default_rng(0).integers(0, 256, (5, 48, 48), dtype=np.uint8)
+    cache = evaluate.ProbCache(tmp_path / "probs")
+    first = evaluate.member_probs([pa, pb], faces, "flip", cache=cache)
+    assert len(list((tmp_path / "probs").glob("*.npy"))) == 2
+    np.testing.assert_allclose(first[0], evaluate.member_probs([pa], faces, "flip")[0], rtol=1e-6)  # uncached
+
+    calls = []
+    real = evaluate.predict
+    monkeypatch.setattr(evaluate, "predict", lambda *a, **k: calls.append(a[2]) or real(*a, **k))
+    again = evaluate.member_probs([pa, pb], faces, "flip", cache=evaluate.ProbCache(tmp_path / "probs"))
+    assert calls == [] and all(np.array_equal(x, y) for x, y in zip(first, again))  # read back, not recomputed
+    evaluate.member_probs([pa, pb], faces, ["flip", "none"], cache=cache)  # b under another mode: one new entry
+    assert calls == ["none"]
+    evaluate.member_probs([pa], faces[:4], "flip", cache=cache)  # other faces: another entry
+    assert calls == ["none", "flip"]
+    # a retrained member (other weights, same path) is a new model file, so a new entry
+    pa2 = evaluate.load_predictor(_tiny(tmp_path, 7, "a"))
+    assert pa2.sha256 != pa.sha256
+    assert not np.allclose(evaluate.member_probs([pa2], faces, "flip", cache=cache)[0], first[0])
+    assert calls == ["none", "flip", "flip"]
+    # a damaged entry is recomputed (and rewritten), never trusted
+    where = cache.path(pb, faces, "flip")
+    where.write_bytes(b"not a numpy file")
+    np.testing.assert_array_equal(evaluate.member_probs([pb], faces, "flip", cache=cache)[0], first[1])
+    assert calls[-1] == "flip" and np.load(where).shape == (5, 7)
+    with pytest.raises(evaluate.EvaluateError, match="2 member TTA modes for 1 members"):
+        evaluate.member_probs([pa], faces, ["flip", "none"])
+
+
+def test_choose_member_tta_by_hand() -> None:
+    # labels (0, 1, 1). Under mode "x" member A is right on faces 0 and 1, B on none, and every mix of them fails
+    # face 2 (class 0 gets >= 0.6); under "y" A is right on none and B on faces 1 and 2, and every mix fails face 0
+    # (class 0 gets <= 0.45): both uniform modes top out at 2/3. A under x with B under y and weight a on A is right
+    # on face 0 iff 0.9a + 0.4(1-a) > 0.5 (a > 0.2), on face 1 always, on face 2 iff 0.4a + 0.8(1-a) > 0.5 (a < 0.75).
+    labels = np.array([0, 1, 1])
+    a_x = np.array([[0.9, 0.1], [0.2, 0.8], [0.6, 0.4]])
+    a_y = np.array([[0.45, 0.55], [0.7, 0.3], [0.7, 0.3]])
+    b_x = np.array([[0.1, 0.9], [0.9, 0.1], [0.9, 0.1]])
+    b_y = np.array([[0.4, 0.6], [0.3, 0.7], [0.2, 0.8]])
+    r = evaluate.choose_member_tta({"x": [a_x, b_x], "y": [a_y, b_y]}, labels, 0.05)
+    assert r["member_tta"] == ["x", "y"] and r["accuracy"] == 1.0
+    assert 0.2 < r["weights"][0] <= 0.75 + 1e-9  # 0.75 sits on the boundary of face 2 (a float tie)
+    assert [r["uniform"][m]["accuracy"] for m in ("x", "y")] == pytest.approx([2 / 3, 2 / 3])
+    want = evaluate.choose_weights([a_x, b_y], labels, 0.05)
+    assert r["weights"] == pytest.approx(want["weights"]) and r["nll"] == pytest.approx(want["nll"])
+    assert r["steps"] and r["steps"][-1]["accuracy"] == 1.0
+    # when no member gains from another mode the best uniform mode is kept
+    same = evaluate.choose_member_tta({"x": [a_x, a_x], "y": [a_y, a_y]}, labels, 0.05)
+    assert same["member_tta"] == ["x", "x"] and same["steps"] == []
+
+
+def test_per_member_tta_evaluate_and_card(tmp_path: Path) -> None:
+    root = write_kaggle_folder(tmp_path / "fer", per_class={c: 10 for c in LABELS}, test_per_class=3)
+    cfg = {"val_fraction": 0.2, "drop_leaked": True, "drop_blank": True, "drop_conflicts": False, "seed": 0}
+    a, b = _tiny(tmp_path, 0, "a", cfg), _tiny(tmp_path, 1, "b", cfg)
+    prep = prepare(DataConfig(**cfg), Preprocess(), load(root))
+    preds = [evaluate.load_predictor(a), evaluate.load_predictor(b)]
+    # a fixed per-member TTA is each member under its own mode, equal weights
+    r = evaluate.evaluate([a, b], root, member_tta=["flip", "none"])
+    pa = evaluate.member_probs(preds[:1], prep.test_x, "flip")[0]
+    pb = evaluate.member_probs(preds[1:], prep.test_x, "none")[0]
+    want = float((np.log(0.5 * pa + 0.5 * pb).argmax(1) == prep.test_y).mean())
+    assert r["tta"] == "per-member" and r["member_tta"] == ["flip", "none"] and r["accuracy"] == pytest.approx(want)
+    assert set(r["by_tta"]) == {"per-member"}
+
+    # chosen on the validation slice: the headline is never worse there than the best uniform mode
+    c = evaluate.evaluate([a, b], root, tta=["flip", "none"], choose=True, member_tta="choose",
+                          cache=evaluate.ProbCache(tmp_path / "probs"))
+    chosen = c["ensemble"]["chosen_on"]
+    assert chosen["split"] == "val" and chosen["n"] == len(prep.val_y)
+    assert chosen["accuracy"] >= max(chosen["uniform"][m]["accuracy"] for m in ("flip", "none"))
+    assert (c["tta"] == "per-member") == (len(set(chosen["member_tta"])) > 1)
+    assert {"flip", "none"} <= set(c["by_tta"])
+    card = evaluate.write_ensemble_card(tmp_path / "ab.ensemble.json", c, "cmd")
+    again = evaluate.evaluate(card, root, tta="auto")
+    assert again["accuracy"] == c["accuracy"] and again["tta"] == c["tta"]
+
+    # a hand-written per-member card round-trips and its modes reach the members
+    d = json.loads(card.read_text())
+    d["tta"] = "per-member"
+    d["members"][0]["tta"], d["members"][1]["tta"] = "flip", "none"
+    d["weights"] = [0.5, 0.5]
+    card.write_text(json.dumps(d))
+    assert evaluate.read_ensemble_card(card)[2] == ["flip", "none"]
+    assert evaluate.evaluate(card, root, tta="auto")["accuracy"] == pytest.approx(want)
+    del d["members"][1]["tta"]
+    card.write_text(json.dumps(d))
+    with pytest.raises(evaluate.EvaluateError, match="each member's tta"):
+        evaluate.evaluate(card, root)
+
+    with pytest.raises(evaluate.EvaluateError, match="needs --choose-weights"):
+        evaluate.evaluate([a, b], root, member_tta="choose")
+    with pytest.raises(evaluate.EvaluateError, match="3 member TTA modes for 2 members"):
+        evaluate.evaluate([a, b], root, member_tta=["flip", "none", "flip"])
