@@ -145,6 +145,9 @@ def test_prob_cache_reuses_members_and_keys_on_model_tta_and_faces(tmp_path: Pat
     assert calls[-1] == "flip" and np.load(where).shape == (5, 7)
     with pytest.raises(evaluate.EvaluateError, match="2 member TTA modes for 1 members"):
         evaluate.member_probs([pa], faces, ["flip", "none"])
+    # one model through the cache scores its log-probabilities: the same predictions as its logits
+    cached = evaluate.ensemble_scores([pb], faces, "flip", cache=cache)
+    np.testing.assert_allclose(cached, evaluate.log_softmax(evaluate.predict(pb, faces, "flip")), atol=1e-5)
 
 
 def test_choose_member_tta_by_hand() -> None:
