@@ -28,6 +28,7 @@ ensemble of the same members costs no model runs.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -61,6 +62,14 @@ class Predictor(Protocol):
 
 class _Base:
     preprocess: Preprocess
+    model_file: Path
+
+    @functools.cached_property
+    def sha256(self) -> str:
+        """The model file's sha256, which keys the probability cache (hashed on first use only)."""
+        from ferry.io import sha256_file
+
+        return sha256_file(self.model_file)
 
     def predict_logits(self, crops: Sequence[np.ndarray] | np.ndarray, batch_size: int = 256) -> np.ndarray:
         """Outputs on face crops of any size, no TTA."""
@@ -152,8 +161,10 @@ class ProbCache:
         return self._images[id(crops)][1]
 
     def path(self, pred: Predictor, crops: Sequence[np.ndarray] | np.ndarray, tta: str) -> Path | None:
-        model = getattr(pred, "sha256", None)
-        if self.root is None or model is None:
+        if self.root is None:
+            return None
+        model = getattr(pred, "sha256", None)  # a predictor without a model file is not cached
+        if model is None:
             return None
         import hashlib
 
@@ -311,16 +322,8 @@ def _verify_checkpoint(path: Path) -> None:
 
 
 def load_predictor(path: str | Path, threads: int = 2) -> Predictor:
-    """A predictor for a checkpoint, an ONNX artifact or a release bundle folder (``sha256``: its model file's,
-    which keys the probability cache)."""
-    from ferry.io import sha256_file
-
-    pred = _load_predictor(Path(path), threads)
-    pred.sha256 = sha256_file(pred.model_file)
-    return pred
-
-
-def _load_predictor(path: Path, threads: int) -> Predictor:
+    """A predictor for a checkpoint, an ONNX artifact or a release bundle folder."""
+    path = Path(path)
     if not path.exists():
         raise EvaluateError(f"{path}: no such file or folder (a .safetensors checkpoint, an .onnx artifact or a "
                             f"release bundle folder)")
