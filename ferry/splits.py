@@ -4,7 +4,7 @@ as the test split, optional drops from the audit, every image resized once by th
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,8 +61,21 @@ def resize_all(images: np.ndarray, pre: Preprocess) -> np.ndarray:
     return np.stack([pre.resize(im) for im in images]) if len(images) else np.zeros((0, *pre.size), np.uint8)
 
 
-def prepare(cfg: DataConfig, pre: Preprocess, data: FerData | None = None) -> Prepared:
-    embedded = False
+def prepare_source(cfg: DataConfig) -> Prepared:
+    """The splits at the source's own resolution (FER2013: 48 x 48), unresized: the faces a teacher-logit cache is
+    keyed on; each model resizes them itself (``resized``)."""
+    src, embedded = resolve_source(cfg)
+    data = load(src)
+    return prepare(cfg, Preprocess(size=tuple(data.images.shape[1:3])), data, embedded=embedded)
+
+
+def resized(p: Prepared, pre: Preprocess) -> Prepared:
+    """``p`` with every split resized by the contract ``pre`` (the same images in the same order)."""
+    return replace(p, train_x=resize_all(p.train_x, pre), val_x=resize_all(p.val_x, pre),
+                   test_x=resize_all(p.test_x, pre))
+
+
+def prepare(cfg: DataConfig, pre: Preprocess, data: FerData | None = None, embedded: bool = False) -> Prepared:
     if data is None:
         src, embedded = resolve_source(cfg)
         data = load(src)

@@ -1,10 +1,26 @@
-"""Knowledge distillation's two pieces, used by distillation and by pruning recovery: the Hinton KD loss and the
-FKD-style cache of teacher logits per augmentation.
+"""Knowledge distillation's pieces, used by distillation and by pruning recovery: the Hinton KD loss, the teacher
+signal (one teacher, or an ensemble card's weighted members) and the FKD-style cache of teacher logits.
 
-For each cached epoch the cache stores the augmentation parameter rows of every training image and the teacher's
-logits on exactly those augmented faces (optionally averaged over the face and its mirror, ``tta="flip"``). A
-student epoch then costs what a plain student epoch costs; the teacher runs once per cached epoch. A cache built
-for another teacher, data set, augmentation, seed or TTA is refused.
+The cache is keyed on the **source faces** (FER2013's 48 x 48 crops, before any resize) and on the augmentation
+(config, seed, epoch), never on a student's input size: for cached epoch ``e`` the augmentation rows are
+``augment.sample_params(n, aug, epoch_generator(seed + 7919, e))``, each member resizes the source faces to its
+own size, applies the rows and runs its TTA views (``ferry_robot.tta``; view logits merged by their mean). So every
+student size, every pruning recovery and every ensemble weighting reads the same files. Each member's logits are
+stored on their own (``members/<key>/epoch_NNNN.safetensors``, with the rows that made them); the ensemble's
+signal is combined when read:
+
+- ``merge = "prob"``: the log of the weighted mean of the members' softmax probabilities (the ensemble card's own
+  rule, what evaluation scores);
+- ``merge = "logit"``: the weighted mean of the members' logits.
+
+A cached epoch is built once (resumable per epoch and member) and verified when read: its augmentation rows must
+equal the recomputed ones, its logits must be finite and of the right shape, and its content hash must match; a
+file that fails is recomputed. Under ``torchrun --nproc_per_node N`` the ranks shard the faces of each epoch and
+rank 0 joins the shards, so a user with a large backbone builds the cache on more cores or machines.
+
+Runners: ``torch`` (fp32, or bf16 autocast with ``bf16=True``: fastest on AMX-BF16 hosts) or ``onnx`` (each member
+exported to fp32 ONNX and run by ONNX Runtime: 1.6-2x torch fp32 on CPUs without bf16 units, same logits to
+~1e-5). ``parity`` measures a runner against torch fp32 on held-out faces; the distill stage records it.
 """
 
 from __future__ import annotations
@@ -13,8 +29,9 @@ import hashlib
 import json
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -25,12 +42,20 @@ from tqdm import tqdm
 
 from ferry.io import atomic_path, write_json_atomic
 from ferry.splits import resize_all
+from ferry_robot import tta as tta_mod
 from ferry_robot.preprocess import Preprocess
 from models import checkpoint
+from models import ensemble as ensemble_card
 from models.artifact import Artifact
 from optimize import augment, trainer
 
 log = logging.getLogger(__name__)
+
+TEACHER_TTA = tta_mod.MODES  # views the teacher logits are averaged over on each augmented face
+MERGES = ("prob", "logit")
+RUNNERS = ("torch", "onnx")
+FORMAT = "ferry.teacher_logits/2"
+SEED_OFFSET = 7919  # the cache's augmentation stream: (loop.seed + SEED_OFFSET, epoch)
 
 
 def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, labels: torch.Tensor,
@@ -43,112 +68,310 @@ def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, labels: 
     return alpha * soft + (1 - alpha) * hard
 
 
-TEACHER_TTA = ("none", "flip")  # views the teacher logits are averaged over (ferry_robot.tta names)
-
-
 class CacheMismatch(ValueError):
     """A logit cache on disk was built for another teacher, data set or augmentation."""
 
 
-def _teacher_forward(teachers: list[tuple[torch.nn.Module, Preprocess]], images: np.ndarray,
-                     params: torch.Tensor, batch_size: int = 256, tta: str = "none",
-                     bf16: bool = False) -> torch.Tensor:
-    """Mean logits of the teachers on the augmented faces ``apply(images, params)`` (each at its own size).
+class TeacherError(ValueError):
+    """A teacher source (checkpoint or ensemble card) cannot be used; the message says why and what to do."""
 
-    ``tta="flip"``: each teacher's logits are the mean over the augmented face and its mirror (the robot's
-    ``ferry_robot.tta`` flip view, applied to the augmented face), so the student learns the TTA teacher."""
-    if tta not in TEACHER_TTA:
-        raise ValueError(f"teacher_tta must be one of {list(TEACHER_TTA)}, got {tta!r}")
-    total = None
-    for model, pre in teachers:
-        model.eval()
-        imgs = torch.from_numpy(np.ascontiguousarray(resize_all(images, pre)))
-        chunks = []
-        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            for i in range(0, len(imgs), batch_size):
-                x = trainer.to_input(augment.apply(imgs[i:i + batch_size], params[i:i + batch_size]), pre)
-                out = model(x).float()
-                if tta == "flip":
-                    out = 0.5 * (out + model(x.flip(-1)).float())
-                chunks.append(out)
-        logits = torch.cat(chunks)
-        total = logits if total is None else total + logits
-    return total / len(teachers)
+
+# ---------------------------------------------------------------------------------------------- the teacher
+@dataclass(frozen=True)
+class TeacherSignal:
+    """What a student learns from: members (Artifacts), a weight and a TTA mode each, and how they merge."""
+
+    members: tuple[Artifact, ...]
+    weights: tuple[float, ...]
+    tta: tuple[str, ...]
+    merge: str = "prob"
+    card: str = ""  # the ensemble card it came from, if any
+
+    def __post_init__(self) -> None:
+        errs = ensemble_card.check_weights(list(self.weights), len(self.members))
+        if len(self.tta) != len(self.members):
+            errs.append(f"{len(self.tta)} TTA modes for {len(self.members)} members")
+        errs += [f"tta {t!r} is not one of {list(TEACHER_TTA)}" for t in self.tta if t not in TEACHER_TTA]
+        if self.merge not in MERGES:
+            errs.append(f"merge must be one of {list(MERGES)}, got {self.merge!r}")
+        if not self.members:
+            errs.append("no teacher")
+        if errs:
+            raise TeacherError("teacher: " + "; ".join(errs))
+
+    @classmethod
+    def of(cls, teachers: Sequence[Artifact], tta: str = "none", merge: str = "logit") -> "TeacherSignal":
+        """Equal-weight teachers, each under ``tta`` (mean logits by default: the historical plain ensemble)."""
+        return cls(tuple(teachers), (1.0,) * len(teachers), (tta,) * len(teachers), merge)
+
+    @classmethod
+    def from_card(cls, path: str | Path, tta: str = "", merge: str = "prob") -> "TeacherSignal":
+        """An ensemble card's members (verified by sha256), its weights, and its members' TTA unless ``tta``
+        names one mode for all of them (ten-crop on every augmented view costs 5x flip)."""
+        try:
+            card = ensemble_card.read(path)
+        except ensemble_card.CardError as e:
+            raise TeacherError(str(e)) from e
+        members = tuple(Artifact.load(p) for p in card.members)
+        ttas = (tta,) * len(members) if tta else card.member_tta
+        return cls(members, card.weights, ttas, merge, str(path))
+
+    def describe(self) -> dict[str, Any]:
+        return {"card": self.card or None, "merge": self.merge,
+                "members": [{"name": m.name, "sha256": m.sha256, "weight": w, "tta": t}
+                            for m, w, t in zip(self.members, self.weights, self.tta)]}
+
+    def combine(self, logits: Sequence[torch.Tensor]) -> torch.Tensor:
+        """The ensemble's teacher logits from each member's (N, K) logits."""
+        if len(logits) == 1:
+            return logits[0]
+        w = torch.tensor(self.weights, dtype=torch.float32)
+        w = w / w.sum()
+        stack = torch.stack([x.float() for x in logits])  # (M, N, K)
+        if self.merge == "logit":
+            return torch.einsum("m,mnk->nk", w, stack)
+        logp = torch.log_softmax(stack, dim=2) + torch.log(w.clamp_min(1e-30)).view(-1, 1, 1)
+        return torch.logsumexp(logp, dim=0)
+
+
+# ---------------------------------------------------------------------------------------------- runners
+class _Runner:
+    """One member on augmented faces: resize the source faces to its size, augment, TTA views, mean logits."""
+
+    def __init__(self, member: Artifact, tta: str, runner: str = "torch", bf16: bool = False,
+                 work_dir: Path | None = None, threads: int = 0):
+        self.model, card = checkpoint.load_model(member.path)
+        self.pre = Preprocess.from_dict(card["preprocessing"])
+        self.tta, self.runner, self.bf16 = tta, runner, bf16
+        self.session = None
+        if runner == "onnx":
+            self.session = _onnx_session(self.model, self.pre, member, work_dir, threads)
+        elif runner == "torch":
+            self.model = self.model.to(memory_format=torch.channels_last)
+
+    def views(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Augmented float pixels (N, 1, h, w) -> the TTA views stacked view-major (V*N, 1, h, w)."""
+        if self.tta == "none":
+            return pixels
+        if self.tta == "flip":
+            return torch.cat([pixels, pixels.flip(-1)])
+        v = tta_mod.views(pixels[:, 0].numpy(), self.tta)  # the robot's own crops (cv2 on float pixels)
+        return torch.from_numpy(np.ascontiguousarray(v.reshape(-1, *v.shape[2:]))).unsqueeze(1)
+
+    @torch.no_grad()
+    def logits(self, source: np.ndarray, params: torch.Tensor, batch_size: int = 256) -> torch.Tensor:
+        imgs = torch.from_numpy(np.ascontiguousarray(resize_all(source, self.pre)))
+        n_views = tta_mod.N_VIEWS[self.tta]
+        out = []
+        for i in range(0, len(imgs), batch_size):
+            x = trainer.to_input(self.views(augment.apply(imgs[i:i + batch_size], params[i:i + batch_size])), self.pre)
+            if self.session is not None:
+                y = torch.from_numpy(self.session.run(None, {"input": np.ascontiguousarray(x.numpy())})[0])
+            else:
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                    y = self.model(x).float()
+            out.append(torch.from_numpy(tta_mod.merge(y.numpy(), n_views)))
+        return torch.cat(out) if out else torch.zeros((0, 7))
+
+
+def _onnx_session(model: torch.nn.Module, pre: Preprocess, member: Artifact, work_dir: Path | None, threads: int):
+    """fp32 ONNX of ``model`` (exported once into ``work_dir``, named by the member's sha256) under ORT."""
+    import onnxruntime as ort
+
+    from ferry.ort import session_options
+
+    work_dir = Path(work_dir or ".")
+    work_dir.mkdir(parents=True, exist_ok=True)
+    path = work_dir / f"{member.sha256[:16]}.fp32.onnx"
+    if not path.is_file():
+        example = torch.zeros(2, pre.channels, *pre.size)
+        with atomic_path(path) as tmp:
+            torch.onnx.export(model.eval(), (example,), str(tmp), input_names=["input"], output_names=["logits"],
+                              dynamic_axes={"input": {0: "n"}, "logits": {0: "n"}}, opset_version=17, dynamo=False)
+    return ort.InferenceSession(str(path), session_options(threads or 2), providers=["CPUExecutionProvider"])
+
+
+def parity(signal: TeacherSignal, faces: np.ndarray, runner: str, bf16: bool, aug: augment.AugConfig,
+           seed: int = 0, work_dir: Path | None = None, threads: int = 0) -> dict[str, Any]:
+    """Each member's logits under ``runner`` against torch fp32 on ``faces`` (augmented as cached epoch 0):
+    max and mean |Δlogit|, top-1 agreement, and the same for the combined signal."""
+    params = augment.sample_params(len(faces), aug, augment.epoch_generator(seed + SEED_OFFSET, 0))
+    rows, ref_all, got_all = [], [], []
+    for m, t in zip(signal.members, signal.tta):
+        ref = _Runner(m, t, "torch", False).logits(faces, params)
+        got = _Runner(m, t, runner, bf16, work_dir, threads).logits(faces, params)
+        ref_all.append(ref)
+        got_all.append(got)
+        rows.append(_diff(ref, got) | {"member": m.name})
+    out = {"runner": runner, "bf16": bf16, "n": int(len(faces)), "members": rows,
+           "ensemble": _diff(signal.combine(ref_all), signal.combine(got_all))}
+    return out
+
+
+def _diff(ref: torch.Tensor, got: torch.Tensor) -> dict[str, float]:
+    d = (ref - got).abs()
+    return {"max_abs": float(d.max()) if d.numel() else 0.0, "mean_abs": float(d.mean()) if d.numel() else 0.0,
+            "top1_agreement": float((ref.argmax(1) == got.argmax(1)).float().mean()) if len(ref) else 1.0}
+
+
+# ---------------------------------------------------------------------------------------------- the cache
+def source_hash(source: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(source).tobytes()).hexdigest()
+
+
+def _params(n: int, aug: augment.AugConfig, seed: int, epoch: int) -> torch.Tensor:
+    return augment.sample_params(n, aug, augment.epoch_generator(seed + SEED_OFFSET, epoch))
+
+
+def _content_hash(params: torch.Tensor, logits: torch.Tensor) -> str:
+    h = hashlib.sha256(params.contiguous().numpy().tobytes())
+    h.update(logits.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+class MemberLogits:
+    """One member's logits on the cached epochs' augmented source faces: one verified file per epoch."""
+
+    def __init__(self, root: Path, meta: dict[str, Any]):
+        self.root, self.meta = Path(root), meta
+
+    @staticmethod
+    def describe(member: Artifact, tta: str, src_hash: str, n: int, aug: augment.AugConfig, seed: int,
+                 runner: str, bf16: bool) -> dict[str, Any]:
+        meta = {"format": FORMAT, "member": member.sha256, "name": member.name, "tta": tta, "source_hash": src_hash,
+                "n": n, "aug": aug.to_dict(), "seed": seed, "runner": runner + ("-bf16" if bf16 and runner == "torch"
+                                                                                 else "-fp32")}
+        return json.loads(json.dumps(meta))
+
+    @classmethod
+    def open(cls, cache_dir: Path, meta: dict[str, Any]) -> "MemberLogits":
+        key = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:24]
+        root = Path(cache_dir) / "members" / key
+        meta_path = root / "meta.json"
+        if meta_path.is_file():
+            on_disk = json.loads(meta_path.read_text())
+            diffs = sorted(k for k in set(on_disk) | set(meta) if on_disk.get(k) != meta.get(k))
+            if diffs:
+                raise CacheMismatch(f"{root}: logit cache was built for another run ({', '.join(diffs)} differ); "
+                                    f"delete it or use another cache_dir")
+        else:
+            root.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(meta_path, meta)
+        return cls(root, meta)
+
+    def file(self, epoch: int) -> Path:
+        return self.root / f"epoch_{epoch:04d}.safetensors"
+
+    def _shard(self, epoch: int, rank: int, world: int) -> Path:
+        return self.root / f"epoch_{epoch:04d}.shard{rank}of{world}.safetensors"
+
+    def read(self, epoch: int, params: torch.Tensor) -> torch.Tensor | None:
+        """The epoch's logits, or None when the file is missing or fails verification (it is then removed)."""
+        f = self.file(epoch)
+        if not f.is_file():
+            return None
+        why = ""
+        try:
+            with safe_open(str(f), framework="pt") as fh:
+                meta = fh.metadata() or {}
+                stored, logits = fh.get_tensor("params"), fh.get_tensor("logits")
+            if stored.shape != params.shape or not torch.equal(stored, params):
+                why = "its augmentation rows are not this epoch's"
+            elif logits.ndim != 2 or len(logits) != self.meta["n"] or not bool(torch.isfinite(logits).all()):
+                why = f"its logits have shape {tuple(logits.shape)} or are not finite"
+            elif meta.get("sha256") != _content_hash(stored, logits):
+                why = "its content hash does not match"
+        except Exception as e:  # a truncated or foreign file
+            why = f"unreadable ({type(e).__name__}: {e})"
+        if why:
+            log.warning("kd: cached teacher logits %s rejected (%s); recomputing", f, why)
+            f.unlink(missing_ok=True)
+            return None
+        return logits
+
+    def _write(self, path: Path, params: torch.Tensor, logits: torch.Tensor) -> None:
+        with atomic_path(path) as tmp:
+            save_file({"params": params.contiguous(), "logits": logits.contiguous()}, str(tmp),
+                      metadata={"sha256": _content_hash(params, logits)})
+
+    def compute(self, epoch: int, run: _Runner, source: np.ndarray, params: torch.Tensor) -> None:
+        """Build this epoch's file; under torchrun every rank computes a contiguous shard and rank 0 joins them."""
+        rank, world = trainer._rank(), trainer._world()
+        n = len(source)
+        lo, hi = n * rank // world, n * (rank + 1) // world
+        shard = self._shard(epoch, rank, world) if world > 1 else self.file(epoch)
+        if world == 1 or not shard.is_file():
+            self._write(shard, params[lo:hi], run.logits(source[lo:hi], params[lo:hi]))
+        if world > 1:
+            torch.distributed.barrier()
+            if rank == 0:
+                parts = []
+                for r in range(world):
+                    with safe_open(str(self._shard(epoch, r, world)), framework="pt") as fh:
+                        parts.append(fh.get_tensor("logits"))
+                self._write(self.file(epoch), params, torch.cat(parts))
+                for r in range(world):
+                    self._shard(epoch, r, world).unlink(missing_ok=True)
+            torch.distributed.barrier()
 
 
 class LogitCache:
-    """Teacher logits per (cached epoch, training image), with the augmentation rows that produced them."""
+    """The teacher signal per (cached epoch, training face), with the augmentation rows that produced it."""
 
-    def __init__(self, root: Path, meta: dict[str, Any]):
-        self.root = Path(root)
-        self.meta = meta
-        self.epochs = int(meta["epochs"])
+    def __init__(self, signal: TeacherSignal, members: list[MemberLogits], n: int, aug: augment.AugConfig,
+                 seed: int, epochs: int):
+        self.signal, self.members, self.n, self.aug, self.seed, self.epochs = signal, members, n, aug, seed, epochs
         self._loaded: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    # ------------------------------------------------------------------ identity
-    @staticmethod
-    def describe(teachers: list[Artifact], data_hash: str, n: int, aug: augment.AugConfig, seed: int,
-                 epochs: int, train_hash: str, tta: str = "none") -> dict[str, Any]:
-        meta = {"format": "ferry.logit_cache/1", "teachers": sorted(t.sha256 for t in teachers),
-                "data_hash": data_hash, "train_hash": train_hash, "n": n, "aug": aug.to_dict(), "seed": seed,
-                "epochs": epochs}
-        if tta != "none":  # absent for plain logits, so caches built before TTA existed stay valid
-            meta["teacher_tta"] = tta
-        return json.loads(json.dumps(meta))  # the form it takes on disk (tuples become lists)
+    @property
+    def roots(self) -> list[str]:
+        return [str(m.root) for m in self.members]
 
-    @staticmethod
-    def key(meta: dict[str, Any]) -> str:
-        return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:24]
+    def describe(self) -> dict[str, Any]:
+        return {"format": FORMAT, "epochs": self.epochs, "n": self.n, "seed": self.seed, "aug": self.aug.to_dict(),
+                "teacher": self.signal.describe(), "runner": self.members[0].meta["runner"], "roots": self.roots}
 
     @classmethod
-    def open(cls, root: Path, expect: dict[str, Any]) -> "LogitCache":
-        root = Path(root)
-        meta_path = root / "meta.json"
-        if not meta_path.exists():
-            raise CacheMismatch(f"{root}: not a logit cache (no meta.json)")
-        meta = json.loads(meta_path.read_text())
-        diffs = [k for k in sorted(set(meta) | set(expect)) if k not in ("complete",) and meta.get(k) != expect.get(k)]
-        if diffs:
-            what = ", ".join(f"{k} (cache {str(meta.get(k))[:40]!r} vs wanted {str(expect.get(k))[:40]!r})"
-                             for k in diffs)
-            raise CacheMismatch(f"{root}: logit cache was built for another run: {what}; delete it or use another "
-                                f"cache_dir")
-        return cls(root, meta)
-
-    @classmethod
-    def build(cls, teachers: list[Artifact], train_x: np.ndarray, data_hash: str, aug: augment.AugConfig,
-              seed: int, epochs: int, cache_dir: Path, tta: str = "none", bf16: bool = False) -> "LogitCache":
-        """Open the matching cache under ``cache_dir`` or compute the missing epochs (resumable per epoch)."""
-        train_hash = hashlib.sha256(np.ascontiguousarray(train_x).tobytes()).hexdigest()
-        meta = cls.describe(teachers, data_hash, len(train_x), aug, seed, epochs, train_hash, tta)
-        root = Path(cache_dir) / cls.key(meta)
-        root.mkdir(parents=True, exist_ok=True)
-        if not (root / "meta.json").exists():
-            write_json_atomic(root / "meta.json", meta)
-        cache = cls.open(root, meta)
-        missing = [e for e in range(epochs) if not cache._epoch_file(e).exists()]
-        if missing:
-            models = [(m, Preprocess.from_dict(card["preprocessing"]))
-                      for m, card in (checkpoint.load_model(t.path) for t in teachers)]
+    def build(cls, signal: TeacherSignal, source: np.ndarray, aug: augment.AugConfig, seed: int, epochs: int,
+              cache_dir: Path, runner: str = "torch", bf16: bool = False, threads: int = 0) -> "LogitCache":
+        """Open the cache for ``signal`` on the source faces, computing the missing (member, epoch) files."""
+        if runner not in RUNNERS:
+            raise TeacherError(f"cache runner must be one of {list(RUNNERS)}, got {runner!r}")
+        if epochs < 1:
+            raise TeacherError(f"cache epochs must be >= 1, got {epochs}")
+        src_hash = source_hash(source)
+        members = [MemberLogits.open(cache_dir, MemberLogits.describe(m, t, src_hash, len(source), aug, seed, runner,
+                                                                      bf16))
+                   for m, t in zip(signal.members, signal.tta)]
+        cache = cls(signal, members, len(source), aug, seed, epochs)
+        pairs = [(i, e) for e in range(epochs) for i in range(len(members))]
+        rows = {e: _params(len(source), aug, seed, e) for e in range(epochs)}
+        have = torch.tensor([int(members[i].read(e, rows[e]) is not None) for i, e in pairs])  # verified, or redone
+        if trainer._world() > 1:  # every rank must walk the same list (each epoch ends in a barrier)
+            torch.distributed.all_reduce(have, op=torch.distributed.ReduceOp.MIN)
+        todo = [p for p, h in zip(pairs, have.tolist()) if not h]
+        if todo:
+            runs: dict[int, _Runner] = {}
             t0 = time.time()
-            for e in tqdm(missing, desc="cache teacher logits", unit="epoch"):
-                params = augment.sample_params(len(train_x), aug, augment.epoch_generator(seed + 7919, e))
-                logits = _teacher_forward(models, train_x, params, tta=tta, bf16=bf16)
-                with atomic_path(cache._epoch_file(e)) as tmp:
-                    save_file({"params": params.contiguous(), "logits": logits.contiguous()}, str(tmp))
-            log.info("distill: cached %d epoch(s) of teacher logits for %d images in %.0f s -> %s", len(missing),
-                     len(train_x), time.time() - t0, root)
+            for i, e in tqdm(todo, desc="cache teacher logits", unit="member-epoch", disable=trainer._rank() != 0):
+                if i not in runs:
+                    runs[i] = _Runner(signal.members[i], signal.tta[i], runner, bf16, Path(cache_dir) / "onnx",
+                                      threads)
+                members[i].compute(e, runs[i], source, rows[e])
+            log.info("kd: cached %d member-epoch(s) of teacher logits for %d faces in %.0f s (%s) -> %s", len(todo),
+                     len(source), time.time() - t0, members[0].meta["runner"], Path(cache_dir) / "members")
         return cache
-
-    # ------------------------------------------------------------------ access
-    def _epoch_file(self, e: int) -> Path:
-        return self.root / f"epoch_{e:04d}.safetensors"
 
     def _get(self, epoch: int) -> tuple[torch.Tensor, torch.Tensor]:
         e = epoch % self.epochs
         if e not in self._loaded:
-            with safe_open(str(self._epoch_file(e)), framework="pt") as f:
-                self._loaded = {e: (f.get_tensor("params"), f.get_tensor("logits"))}
+            params = _params(self.n, self.aug, self.seed, e)
+            logits = [m.read(e, params) for m in self.members]
+            if any(x is None for x in logits):
+                bad = [str(m.file(e)) for m, x in zip(self.members, logits) if x is None]
+                raise CacheMismatch(f"cached teacher logits missing or rejected: {bad}; rerun the same command to "
+                                    f"rebuild them")
+            self._loaded = {e: (params, self.signal.combine(logits))}  # type: ignore[arg-type]
         return self._loaded[e]
 
     def params(self, epoch: int) -> torch.Tensor:
@@ -164,14 +387,15 @@ class LogitCache:
         return fn
 
 
-def online_loss_fn(teachers: list[Artifact], train_x: np.ndarray, temperature: float,
-                   alpha: float, tta: str = "none") -> trainer.LossFn:
+def online_loss_fn(signal: TeacherSignal, source: np.ndarray, temperature: float, alpha: float,
+                   bf16: bool = False) -> trainer.LossFn:
     """KD with the teacher run on every batch (the baseline the cache is measured against)."""
-    models = [(m, Preprocess.from_dict(card["preprocessing"]))
-              for m, card in (checkpoint.load_model(t.path) for t in teachers)]
+    runs = [_Runner(m, t, "torch", bf16) for m, t in zip(signal.members, signal.tta)]
 
     def fn(logits: torch.Tensor, y: torch.Tensor, idx: torch.Tensor, _epoch: int, p: torch.Tensor) -> torch.Tensor:
-        t = _teacher_forward(models, train_x[idx.numpy()], p, tta=tta)
+        faces = source[idx.numpy()]
+        t = signal.combine([r.logits(faces, p) for r in runs])
         return kd_loss(logits, t, y, temperature, alpha)
 
     return fn
+

@@ -31,14 +31,14 @@ from torch import nn
 
 from ferry import config as cfgio
 from ferry.hostinfo import hardware
-from ferry.splits import DataConfig, Prepared, prepare
+from ferry.splits import DataConfig, Prepared, prepare_source, resized
 from ferry_robot import LABELS
 from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from models.artifact import Artifact
 from models.checkpoint import PRUNING_FORMAT, PRUNING_KEY, history_json, layer_widths
 from optimize import augment, trainer
-from optimize.kd import TEACHER_TTA
+from optimize.kd import RUNNERS, TEACHER_TTA
 from ferry import stats
 
 log = logging.getLogger(__name__)
@@ -68,8 +68,9 @@ class PruneConfig:
     cache_dir: str = ""  # teacher-logit cache root; "" = the distill stage's ($FERRY_CACHE_DIR/logits)
     cache_epochs: int = 0  # cached augmentations; 0 = steps × recovery_epochs. Set to the distill recipe's
     #                        epoch count (with the same aug and loop.seed) to reuse its cache as is.
-    teacher_tta: str = ""  # views the cached teacher logits average ("none" | "flip"); "" = "none" here, and
-    #                        the [distill] table's in a recipe (so its cache is reused)
+    teacher_tta: str = ""  # views the cached teacher logits average ("none" | "flip" | "tencrop"); "" = "none"
+    #                        here, and the [distill] table's in a recipe (so its cache is reused)
+    cache_runner: str = "torch"  # "torch" | "onnx": how the cache's teacher runs (optimize.kd)
     taylor_batches: int = 8  # labelled batches whose gradients feed the Taylor importance
     max_layer_ratio: float = 0.9  # no layer loses more than this fraction of its channels
     train_subset: int = 0  # recover on this many training images (seeded draw); 0 = all of them
@@ -100,6 +101,8 @@ class PruneConfig:
         if self.teacher_tta not in ("",) + TEACHER_TTA:
             errs.append(f"teacher_tta must be one of {list(TEACHER_TTA)} (or \"\" for none), "
                         f"got {self.teacher_tta!r}")
+        if self.cache_runner not in RUNNERS:
+            errs.append(f"cache_runner must be one of {list(RUNNERS)}, got {self.cache_runner!r}")
         if self.taylor_batches < 1:
             errs.append(f"taylor_batches must be >= 1, got {self.taylor_batches}")
         if not self.ratio <= self.max_layer_ratio < 1.0:
@@ -192,16 +195,18 @@ def _recover(model: nn.Module, data: Prepared, pre: Preprocess, cfg: PruneConfig
     return state
 
 
-def _logit_cache(teacher: Artifact, data: Prepared, cfg: PruneConfig) -> Any:
-    """The teacher's logits on the recovery epochs' augmented faces: ``optimize.kd.LogitCache``, the distill
-    stage's, so a cache built by the distill run (same teacher, data, aug, seed and epochs) is reused."""
+def _logit_cache(teacher: Artifact | Any, source: Prepared, cfg: PruneConfig) -> Any:
+    """The teacher's logits on the recovery epochs' augmented faces: ``optimize.kd.LogitCache`` over the source
+    faces, the distill stage's, so a cache built by the distill run (same teacher, faces, aug and seed) is reused.
+    ``teacher``: an Artifact, or a ``kd.TeacherSignal`` (e.g. an ensemble card's)."""
     from ferry.data import default_cache_dir
-    from optimize.kd import LogitCache
+    from optimize.kd import LogitCache, TeacherSignal
 
+    signal = teacher if isinstance(teacher, TeacherSignal) else TeacherSignal.of([teacher], cfg.teacher_tta or "none")
     cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir() / "logits"
-    return LogitCache.build([teacher], data.train_x, data.content_hash, cfg.aug, cfg.loop.seed,
+    return LogitCache.build(signal, source.train_x, cfg.aug, cfg.loop.seed,
                             cfg.cache_epochs or cfg.steps * cfg.recovery_epochs, cache_dir,
-                            tta=cfg.teacher_tta or "none", bf16=cfg.loop.bf16)
+                            cfg.cache_runner, cfg.loop.bf16, cfg.loop.threads)
 
 
 class _Shifted:
@@ -226,10 +231,11 @@ def _agreement(parent_logits: np.ndarray, logits: np.ndarray, y: np.ndarray) -> 
             "paired_vs_parent": stats.paired_test(a == y, b == y).to_dict()}
 
 
-def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Artifact | None = None,
+def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Any = None,
           prepared: Prepared | None = None) -> Artifact:
-    """Structurally prune ``src`` (a teacher/student/pruned checkpoint) and recover by KD from ``teacher``
-    (default: ``src`` itself, i.e. the unpruned model teaches its pruned self). Returns the pruned Artifact."""
+    """Structurally prune ``src`` (a teacher/student/pruned checkpoint) and recover by KD from ``teacher`` (an
+    Artifact or a ``kd.TeacherSignal``; default: ``src`` itself, i.e. the unpruned model teaches its pruned self).
+    ``prepared``: the splits at the source resolution. Returns the pruned Artifact."""
     out_dir = Path(out_dir)
     work = out_dir / "work"
     model, card = checkpoint.load_model(src.path)
@@ -239,10 +245,11 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
     example = torch.zeros(shape)
     base_history = list(card.get(PRUNING_KEY, {}).get("history", []))
     params0, macs0 = registry.count_params(model), registry.count_macs(model, tuple(shape))
-    data = prepared or prepare(cfg.data, pre)
-    if 0 < cfg.train_subset < len(data.train_y):
-        keep = np.sort(np.random.default_rng(cfg.loop.seed).permutation(len(data.train_y))[:cfg.train_subset])
-        data = dataclasses.replace(data, train_x=data.train_x[keep], train_y=data.train_y[keep])
+    source = prepared or prepare_source(cfg.data)  # the source faces (the logit cache's key); resized for the model
+    if 0 < cfg.train_subset < len(source.train_y):
+        keep = np.sort(np.random.default_rng(cfg.loop.seed).permutation(len(source.train_y))[:cfg.train_subset])
+        source = dataclasses.replace(source, train_x=source.train_x[keep], train_y=source.train_y[keep])
+    data = resized(source, pre)
     parent_logits = trainer.predict_logits(model, data.test_x, pre, desc="parent test")
 
     # the pruner sees src as loaded (already pruned if src was); a resumed run replays its finished steps on it
@@ -270,8 +277,9 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Arti
     kd_teacher = None
     if cfg.recovery_epochs > 0 and cfg.kd_alpha > 0 and pruner.current_step < cfg.steps:
         t_art = teacher or src
-        kd = _logit_cache(t_art, data, cfg)
-        kd_teacher = {"name": t_art.name, "stage": t_art.stage, "sha256": t_art.sha256}
+        kd = _logit_cache(t_art, source, cfg)
+        kd_teacher = (t_art.describe() if hasattr(t_art, "describe")
+                      else {"name": t_art.name, "stage": t_art.stage, "sha256": t_art.sha256})
 
     while pruner.current_step < cfg.steps:
         k = pruner.current_step + 1

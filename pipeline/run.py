@@ -25,10 +25,12 @@ from export.onnx_export import ExportConfig, export
 from export.quantize import QuantizeConfig, quantize
 from ferry import config as cfgio
 from ferry.data import DataError, resolve_data_dir
-from ferry.splits import DataConfig, resolve_source
+from ferry.splits import DataConfig, prepare_source, resolve_source
+from models import ensemble as ensemble_card
 from models.artifact import Artifact, ArtifactError
 from optimize.augment import AugConfig
 from optimize.distill import DistillConfig, distill
+from optimize.kd import TeacherError, TeacherSignal
 from optimize.prune import PruneConfig, prune
 from optimize.teacher import TeacherConfig, train_teacher
 from optimize.trainer import LoopConfig
@@ -83,7 +85,14 @@ def run(recipe: Recipe) -> dict[str, Artifact]:
     source, _embedded = resolve_source(recipe.distill.data)
     recipe = recipe.with_data(str(source))
     tck = Path(recipe.teacher_checkpoint) if recipe.teacher_checkpoint else None
-    if tck is not None and tck.exists():
+    teacher: Artifact | TeacherSignal | None = None  # what pruning recovery learns from
+    if tck is not None and ensemble_card.is_card(tck):  # an ensemble card teaches; its member 0 heads the lineage
+        recipe = replace(recipe, distill=replace(recipe.distill, teacher=str(tck)))
+        teacher = TeacherSignal.from_card(tck, recipe.distill.teacher_tta, recipe.distill.merge)
+        arts["teacher"] = teacher.members[0]
+        log.info("pipeline: teacher = ensemble card %s (%d members, weights %s, member TTA %s, merge %s)", tck,
+                 len(teacher.members), list(teacher.weights), list(teacher.tta), teacher.merge)
+    elif tck is not None and tck.exists():
         arts["teacher"] = Artifact.load(tck)
         log.info("pipeline: teacher %s (%s)", arts["teacher"].name, tck)
     else:
@@ -91,11 +100,18 @@ def run(recipe: Recipe) -> dict[str, Artifact]:
             log.warning("pipeline: teacher checkpoint %s not found: training [teacher] %s", tck, recipe.teacher.name)
         arts["teacher"] = train_teacher(recipe.teacher, out / "teacher")
     last = arts["teacher"]
-    if "distill" in recipe.stages:
-        last = arts["distill"] = distill(last, recipe.distill, out / "student")
     prune_cfg, export_cfg, quantize_cfg = stage_configs(recipe, str(source))
+    needs = [s for s in ("distill", "prune") if s in recipe.stages]
+    prepared = prepare_source(recipe.distill.data) if needs else None  # the splits, once, at the source size
+    if "distill" in recipe.stages:
+        last = arts["distill"] = distill(last, recipe.distill, out / "student", prepared=prepared)
     if "prune" in recipe.stages:
-        last = arts["prune"] = prune(last, prune_cfg, out / "pruned", teacher=arts["teacher"])
+        if isinstance(teacher, TeacherSignal):
+            teacher = replace(teacher, tta=(prune_cfg.teacher_tta,) * len(teacher.members)
+                              if prune_cfg.teacher_tta else teacher.tta)
+        same = prepared is not None and prune_cfg.data == recipe.distill.data
+        last = arts["prune"] = prune(last, prune_cfg, out / "pruned", teacher=teacher or arts["teacher"],
+                                     prepared=prepared if same else None)
     if "export" in recipe.stages:
         last = arts["export"] = export(last, export_cfg, out / "onnx")
     if "quantize" in recipe.stages:
@@ -121,9 +137,11 @@ def main(argv: list[str] | None = None) -> int:
             recipe = recipe.with_data(args.data)
         resolve_data_dir(recipe.distill.data.source or None)  # a mistyped --data: said now, not after the teacher
         tck = Path(recipe.teacher_checkpoint) if recipe.teacher_checkpoint else None
-        if tck is not None and tck.exists():
+        if tck is not None and ensemble_card.is_card(tck):
+            ensemble_card.read(tck)  # a bad card (missing or changed member, bad weights) is bad input
+        elif tck is not None and tck.exists():
             Artifact.load(tck)  # a broken teacher record is bad input too: say so before anything runs
-    except (cfgio.ConfigError, DataError, ArtifactError) as e:
+    except (cfgio.ConfigError, DataError, ArtifactError, ensemble_card.CardError, TeacherError) as e:
         log.error("pipeline: %s", e)
         return 2
     arts = run(recipe)

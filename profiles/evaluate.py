@@ -43,6 +43,7 @@ from ferry_robot import LABELS
 from ferry_robot import tta as tta_mod
 from ferry_robot.preprocess import ContractError, Preprocess
 from ferry import stats
+from models import ensemble as ensemble_card
 
 log = logging.getLogger(__name__)
 
@@ -365,45 +366,20 @@ def load_test_split(data: str | Path):
     raise EvaluateError(f"{p}: neither a FER2013 folder nor a .csv file")
 
 
-ENSEMBLE_SUFFIX = ".ensemble.json"
-PER_MEMBER = "per-member"  # the by_tta / card name of an ensemble whose members each have their own TTA mode
-MERGE_ENSEMBLE = "log of the weighted mean of the members' softmax probabilities"
+ENSEMBLE_SUFFIX = ensemble_card.SUFFIX
+PER_MEMBER = ensemble_card.PER_MEMBER  # the by_tta / card name of an ensemble whose members each have their own TTA
+MERGE_ENSEMBLE = ensemble_card.MERGE
 _SPLIT_KEYS = ("val_fraction", "drop_leaked", "drop_blank", "drop_conflicts", "seed")
 
 
 def read_ensemble_card(path: str | Path) -> tuple[list[Path], list[float], str | list[str]]:
-    """(member paths, weights, TTA) of an ensemble card — TTA one mode, or one per member when the card's ``tta`` is
-    ``per-member``; every member must exist and match its sha256."""
-    from ferry.io import sha256_file
-
-    path = Path(path)
+    """(member paths, weights, TTA) of an ensemble card (``models.ensemble``: members verified by sha256, weights
+    and modes validated) — TTA one mode, or one per member when the card's ``tta`` is ``per-member``."""
     try:
-        d = json.loads(path.read_text())
-        members, weights, tta = d["members"], [float(w) for w in d["weights"]], str(d["tta"])
-        if tta == PER_MEMBER:
-            tta = [str(m["tta"]) for m in members]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise EvaluateError(f"{path}: not a readable ensemble card ({type(e).__name__}: {e}); it needs members "
-                            f"[{{path, sha256}}] (and each member's tta when tta is {PER_MEMBER!r}), weights and tta "
-                            f"— write one with --choose-weights --card") from e
-    if len(members) != len(weights) or len(members) < 2:
-        raise EvaluateError(f"{path}: {len(members)} members and {len(weights)} weights; an ensemble needs >= 2 "
-                            f"members and one weight each")
-    paths, problems = [], []
-    for m in members:
-        p = (path.parent / m["path"]).resolve()
-        if not p.exists():
-            problems.append(f"member {m['path']} is missing (looked for {p})")
-        elif (got := sha256_file(p)) != m["sha256"]:
-            problems.append(f"member {m['path']} has changed (sha256 {got[:12]}… ≠ the card's {m['sha256'][:12]}…)")
-        paths.append(p)
-    if problems:
-        raise EvaluateError(f"{path}: " + "; ".join(problems) + " — restore the members or re-choose the weights")
-    try:
-        _per_member(tta, len(members))
-    except ValueError as e:
-        raise EvaluateError(f"{path}: {e}") from e
-    return paths, weights, tta
+        card = ensemble_card.read(path)
+    except ensemble_card.CardError as e:
+        raise EvaluateError(str(e)) from e
+    return list(card.members), list(card.weights), card.tta if isinstance(card.tta, str) else list(card.tta)
 
 
 def write_ensemble_card(out: str | Path, result: dict, command: str = "") -> Path:

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import os
 import subprocess
@@ -15,7 +17,7 @@ from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from models.artifact import Artifact
 from optimize import augment, trainer
-from optimize.distill import CacheMismatch, LogitCache, kd_loss
+from optimize.kd import CacheMismatch, LogitCache, TeacherSignal, kd_loss
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,10 +52,17 @@ def _images(n: int = 40) -> np.ndarray:
     return np.random.default_rng(0).integers(0, 256, (n, 48, 48), dtype=np.uint8)
 
 
+def _cache(teachers, x, cache_dir, epochs=1, tta="none", merge="logit", weights=None, **kw) -> LogitCache:
+    sig = TeacherSignal.of(teachers, tta, merge)
+    if weights is not None:
+        sig = dataclasses.replace(sig, weights=tuple(weights))
+    return LogitCache.build(sig, x, augment.AugConfig(), 0, epochs, cache_dir, **kw)
+
+
 def test_cached_logits_equal_the_teachers_on_the_same_augmented_input(tmp_path: Path) -> None:
     t = _teacher(tmp_path)
     x = _images()
-    cache = LogitCache.build([t], x, "data-1", augment.AugConfig(), seed=0, epochs=2, cache_dir=tmp_path / "c")
+    cache = _cache([t], x, tmp_path / "c", epochs=2)
     model, card = checkpoint.load_model(t.path)
     pre = Preprocess.from_dict(card["preprocessing"])
     for epoch in (0, 1, 3):  # epoch 3 cycles back to cached epoch 1
@@ -63,17 +72,19 @@ def test_cached_logits_equal_the_teachers_on_the_same_augmented_input(tmp_path: 
             direct = model(trainer.to_input(augment.apply(torch.from_numpy(x[idx.numpy()]), p[idx]), pre))
         torch.testing.assert_close(cache.logits(epoch)[idx], direct, rtol=1e-4, atol=1e-5)
     assert not torch.equal(cache.params(0), cache.params(1))
-    # reopening finds the same cache without recomputing
-    again = LogitCache.build([t], x, "data-1", augment.AugConfig(), seed=0, epochs=2, cache_dir=tmp_path / "c")
-    assert again.root == cache.root
+    # reopening finds the same files without recomputing; asking for more epochs adds only the new ones
+    again = _cache([t], x, tmp_path / "c", epochs=3)
+    assert again.roots == cache.roots
+    assert sorted(f.name for f in Path(cache.roots[0]).glob("epoch_*")) == [
+        "epoch_0000.safetensors", "epoch_0001.safetensors", "epoch_0002.safetensors"]
 
 
 def test_flip_tta_cache_is_the_mean_over_the_augmented_face_and_its_mirror(tmp_path: Path) -> None:
     t = _teacher(tmp_path)
     x = _images(12)
-    plain = LogitCache.build([t], x, "d", augment.AugConfig(), 0, 1, tmp_path / "c")
-    flip = LogitCache.build([t], x, "d", augment.AugConfig(), 0, 1, tmp_path / "c", tta="flip")
-    assert flip.root != plain.root and flip.meta["teacher_tta"] == "flip" and "teacher_tta" not in plain.meta
+    plain = _cache([t], x, tmp_path / "c")
+    flip = _cache([t], x, tmp_path / "c", tta="flip")
+    assert flip.roots != plain.roots and flip.members[0].meta["tta"] == "flip"
     model, card = checkpoint.load_model(t.path)
     pre = Preprocess.from_dict(card["preprocessing"])
     p = flip.params(0)
@@ -85,25 +96,97 @@ def test_flip_tta_cache_is_the_mean_over_the_augmented_face_and_its_mirror(tmp_p
     assert not torch.allclose(flip.logits(0), plain.logits(0))
 
 
-def test_ensemble_cache_is_the_mean_of_its_teachers(tmp_path: Path) -> None:
+def test_tencrop_cache_runs_the_robots_ten_views_on_the_augmented_face(tmp_path: Path) -> None:
+    from ferry_robot import tta as tta_mod
+
+    t = _teacher(tmp_path)
+    x = _images(6)
+    ten = _cache([t], x, tmp_path / "c", tta="tencrop")
+    model, card = checkpoint.load_model(t.path)
+    pre = Preprocess.from_dict(card["preprocessing"])
+    aug = augment.apply(torch.from_numpy(x), ten.params(0)).numpy()[:, 0]
+    v = tta_mod.views(aug, "tencrop")  # (10, N, 48, 48) float pixels
+    with torch.no_grad():
+        per_view = torch.stack([model(torch.from_numpy(pre.normalize(np.ascontiguousarray(v[k])))) for k in range(10)])
+    torch.testing.assert_close(ten.logits(0), per_view.mean(0), rtol=1e-4, atol=1e-5)
+
+
+def test_ensemble_signal_merges_weighted_logits_or_probabilities(tmp_path: Path) -> None:
     a, b = _teacher(tmp_path, "a", 0), _teacher(tmp_path, "b", 1)
     x = _images(8)
-    ca = LogitCache.build([a], x, "d", augment.AugConfig(), 0, 1, tmp_path / "c")
-    cb = LogitCache.build([b], x, "d", augment.AugConfig(), 0, 1, tmp_path / "c")
-    cab = LogitCache.build([a, b], x, "d", augment.AugConfig(), 0, 1, tmp_path / "c")
-    torch.testing.assert_close(cab.logits(0), (ca.logits(0) + cb.logits(0)) / 2, rtol=1e-5, atol=1e-6)
+    la, lb = _cache([a], x, tmp_path / "c").logits(0), _cache([b], x, tmp_path / "c").logits(0)
+    mean = _cache([a, b], x, tmp_path / "c")
+    torch.testing.assert_close(mean.logits(0), (la + lb) / 2, rtol=1e-5, atol=1e-6)
+    w = _cache([a, b], x, tmp_path / "c", merge="logit", weights=[3, 1])
+    torch.testing.assert_close(w.logits(0), 0.75 * la + 0.25 * lb, rtol=1e-5, atol=1e-6)
+    prob = _cache([a, b], x, tmp_path / "c", merge="prob", weights=[3, 1])
+    hand = torch.log(0.75 * torch.softmax(la, 1) + 0.25 * torch.softmax(lb, 1))
+    torch.testing.assert_close(prob.logits(0), hand, rtol=1e-5, atol=1e-5)
+    assert prob.roots == mean.roots == w.roots  # one file per member: every weighting and merge reads it
 
 
-def test_cache_for_another_teacher_or_data_set_is_refused(tmp_path: Path) -> None:
-    t1, t2 = _teacher(tmp_path, "t1", 0), _teacher(tmp_path, "t2", 1)
+def test_tampered_or_foreign_cache_files_are_recomputed_not_trusted(tmp_path: Path) -> None:
+    from safetensors.torch import save_file
+
+    t = _teacher(tmp_path)
     x = _images(8)
-    c = LogitCache.build([t1], x, "data-1", augment.AugConfig(), 0, 1, tmp_path / "c")
-    other_teacher = LogitCache.describe([t2], "data-1", 8, augment.AugConfig(), 0, 1, c.meta["train_hash"])
-    with pytest.raises(CacheMismatch, match="teachers"):
-        LogitCache.open(c.root, other_teacher)
-    other_data = LogitCache.describe([t1], "data-2", 8, augment.AugConfig(), 0, 1, c.meta["train_hash"])
-    with pytest.raises(CacheMismatch, match="data_hash"):
-        LogitCache.open(c.root, other_data)
+    built = _cache([t], x, tmp_path / "c")
+    good = built.logits(0).clone()
+    f = Path(built.roots[0]) / "epoch_0000.safetensors"
+    save_file({"params": built.params(0), "logits": torch.zeros(8, 7)}, str(f), metadata={"sha256": "0" * 64})
+    with pytest.raises(CacheMismatch, match="rerun"):  # a reader that finds the file tampered refuses it
+        LogitCache(TeacherSignal.of([t]), built.members, 8, augment.AugConfig(), 0, 1).logits(0)
+    assert not f.exists()  # the rejected file is gone, so the next build recomputes it
+    torch.testing.assert_close(_cache([t], x, tmp_path / "c").logits(0), good)
+    f.write_bytes(b"not a safetensors file")
+    torch.testing.assert_close(_cache([t], x, tmp_path / "c").logits(0), good)
+
+
+def test_cache_meta_of_another_run_is_refused(tmp_path: Path) -> None:
+    from optimize.kd import MemberLogits
+
+    t = _teacher(tmp_path)
+    meta = MemberLogits.describe(t, "none", "h", 8, augment.AugConfig(), 0, "torch", False)
+    ml = MemberLogits.open(tmp_path / "c", meta)
+    (ml.root / "meta.json").write_text(json.dumps({**meta, "seed": 5}))
+    with pytest.raises(CacheMismatch, match="seed"):
+        MemberLogits.open(tmp_path / "c", meta)
+
+
+def test_onnx_runner_matches_torch_within_tolerance(tmp_path: Path) -> None:
+    from optimize.kd import parity
+
+    t = _teacher(tmp_path)
+    r = parity(TeacherSignal.of([t], "flip"), _images(16), "onnx", False, augment.AugConfig(), work_dir=tmp_path / "o")
+    assert r["members"][0]["max_abs"] < 1e-3 and r["members"][0]["top1_agreement"] == 1.0
+    onnx = _cache([t], _images(16), tmp_path / "c", tta="flip", runner="onnx")
+    torch_ = _cache([t], _images(16), tmp_path / "c", tta="flip")
+    assert onnx.roots != torch_.roots  # a runner's logits are its own cache
+    torch.testing.assert_close(onnx.logits(0), torch_.logits(0), rtol=1e-3, atol=1e-4)
+
+
+def test_ensemble_card_is_a_teacher_and_its_members_are_verified(tmp_path: Path) -> None:
+    from ferry.io import sha256_file
+    from optimize.kd import TeacherError
+
+    a, b = _teacher(tmp_path, "a", 0), _teacher(tmp_path, "b", 1)
+    card = tmp_path / "ab.ensemble.json"
+    members = [{"path": p.path.name, "sha256": sha256_file(p.path)} for p in (a, b)]
+    card.write_text(json.dumps({"kind": "ensemble", "members": members, "weights": [0.7, 0.3], "tta": "flip"}))
+    sig = TeacherSignal.from_card(card)
+    assert sig.tta == ("flip", "flip") and sig.weights == (0.7, 0.3) and sig.merge == "prob"
+    assert TeacherSignal.from_card(card, tta="none").tta == ("none", "none")
+    for bad, why in ((dict(weights=[float("nan"), 1]), "finite"), (dict(weights=[-1, 1]), ">= 0"),
+                     (dict(weights=[0, 0]), "all be 0"), (dict(tta="fivecrop"), "fivecrop"),
+                     (dict(members=[{"path": "a.safetensors"}] * 2), "sha256")):
+        card.write_text(json.dumps({"kind": "ensemble", "members": members, "weights": [0.7, 0.3], "tta": "flip",
+                                    **bad}))
+        with pytest.raises(TeacherError, match=why):
+            TeacherSignal.from_card(card)
+    card.write_text(json.dumps({"members": members, "weights": [1, 1], "tta": "none"}))
+    a.path.write_bytes(a.path.read_bytes() + b" ")
+    with pytest.raises(TeacherError, match="has changed"):
+        TeacherSignal.from_card(card)
 
 
 @pytest.mark.slow
@@ -123,7 +206,8 @@ def test_distill_stage_end_to_end_on_the_embedded_default(tmp_path: Path, monkey
     assert art.stage == "student" and art.parent_sha256 == t.sha256
     assert art.metrics["test"]["n"] == 28 and 0 <= art.metrics["test"]["accuracy"] <= 1
     assert Artifact.load(art.path).lineage[-1]["name"] == "t"
-    assert len(list((tmp_path / "cache").glob("*/epoch_*.safetensors"))) == 2
+    assert len(list((tmp_path / "cache").glob("members/*/epoch_*.safetensors"))) == 2
+    assert art.metrics["cache"]["teacher"]["members"][0]["sha256"] == t.sha256
 
 
 _DDP = textwrap.dedent("""
