@@ -30,7 +30,7 @@ import logging
 import os
 import sys
 import time
-from typing import Any, Iterator, List, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--show", action="store_true", help="show a live Tk window (needs a display)")
     p.add_argument("--out", metavar="FILE", help="write the annotated image (--image: .png/.jpg/.bmp) or video "
                    "(.avi/.mp4/.mkv)")
+    p.add_argument("--csv", metavar="FILE", help="--video/--camera: one row per face per frame (frame, time_s, "
+                   "track_id, box, the 7 scores, label)")
+    p.add_argument("--plot", metavar="PNG", help="--video/--camera: the emotions over time as a PNG chart")
     p.add_argument("--detector", choices=DETECTORS, default="yunet",
                    help="face detector: yunet (default: the bundle's, else the vendored file) or haar (the paper's)")
     p.add_argument("--detect-width", type=int, default=None, metavar="PX",
@@ -163,6 +166,18 @@ def check_args(args: argparse.Namespace) -> None:
         if src is not None and _same_file(src, out):
             problems.append("--out {}: is the input file itself; write the annotated output to another file so the "
                             "input is kept".format(out))
+    for flag, path, exts in (("--csv", args.csv, (".csv",)), ("--plot", args.plot, (".png",))):
+        if path is None:
+            continue
+        if args.video is None and args.camera is None:
+            problems.append("{} {}: needs --video or --camera (a table over time)".format(flag, path))
+        elif os.path.splitext(path)[1].lower() not in exts:
+            problems.append("{} {}: end the name in {}".format(flag, path, "/".join(exts)))
+        elif os.path.isdir(path):
+            problems.append("{} {}: is a folder; give a file name inside it".format(flag, path))
+        elif not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            problems.append("{} {}: the folder {} does not exist; create it first".format(
+                flag, path, os.path.dirname(os.path.abspath(path))))
     if problems:
         raise UsageError("; ".join(problems))
 
@@ -281,6 +296,7 @@ def run_check(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ferry_robot.api import face_rows, plot_emotions, write_csv
     from ferry_robot.overlay import OverlayError, TkWindow, VideoSink, write_image
     from ferry_robot.pipeline import MAX_SIDE, MIN_SIDE, BadFrame
 
@@ -306,6 +322,12 @@ def run(args: argparse.Namespace) -> int:
         except OverlayError as e:
             raise UsageError("--out {}: {}".format(args.out, e))
     render = bool(args.out or args.show)
+    rows = []  # type: List[Dict[str, Any]]
+    fps_in = 30.0
+    if args.video is not None:
+        cap = cv2.VideoCapture(args.video)
+        fps_in = cap.get(cv2.CAP_PROP_FPS) or 30.0
+        cap.release()
     done = skipped = 0
     first_problem = None  # type: Optional[str]
     t_start = time.perf_counter()
@@ -325,6 +347,8 @@ def run(args: argparse.Namespace) -> int:
                 log.warning("skipped frame %d: %s", i, e)
                 continue
             done += 1
+            if args.csv or args.plot:
+                rows += face_rows(res, fps_in, pipe.labels)
             if args.json:
                 sys.stdout.write(json.dumps(res.to_json()) + "\n")
                 sys.stdout.flush()
@@ -351,6 +375,15 @@ def run(args: argparse.Namespace) -> int:
                 log.error("--out %s: cannot finish the video (%s)", args.out, e)
         if window is not None:
             window.close()
+    if done and (args.csv or args.plot):
+        try:
+            if args.csv:
+                write_csv(args.csv, rows, pipe.labels)
+            if args.plot:
+                plot_emotions(rows, pipe.labels, args.plot)
+        except (OSError, OverlayError) as e:
+            raise UsageError("--csv/--plot: cannot write ({}); check the folder and the free space".format(e))
+        log.info("ferry-robot: %d face rows -> %s", len(rows), ", ".join(p for p in (args.csv, args.plot) if p))
     dt = time.perf_counter() - t_start
     log.info("ferry-robot: %d frames processed, %d skipped, %.1f FPS", done, skipped, done / dt if dt > 0 else 0.0)
     if done == 0:

@@ -4,7 +4,7 @@
 (label and confidence) and a panel with the avatar (an emoji of the top emotion), the top label and one confidence
 bar per emotion; :meth:`Renderer.layout` keeps the panels off every face, tag, the HUD and each other (also with
 6-8 faces close together), shrinking them or, as a last resort, moving them to a strip beside the image.
-``VideoSink`` writes the annotated stream to a video file (atomically: a ``.partial`` file renamed on close;
+``VideoSink`` writes the annotated stream to a video file (atomically: a temp file created exclusively beside it, renamed on close;
 frames of another size are letterboxed), ``write_image`` one image.
 ``TkWindow`` is the live window of the paper's GUI; tkinter is imported only when a window is opened, and
 ``display_available()`` says whether one can be (an X display and tkinter present).
@@ -18,6 +18,7 @@ from __future__ import annotations
 import base64
 import math
 import os
+import tempfile
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import cv2
@@ -384,10 +385,22 @@ def write_image(path: str, img: np.ndarray) -> None:
     ok, buf = cv2.imencode(ext, img)
     if not ok:
         raise OverlayError("cannot encode an image as {!r} for {}; use .png or .jpg".format(ext, path))
-    tmp = path + ".partial"
-    with open(tmp, "wb") as f:
-        f.write(buf.tobytes())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, buf.tobytes())
+
+
+def write_bytes_atomic(path: str, data: bytes) -> None:
+    """``data`` into a temp file created exclusively beside ``path`` (``mkstemp``: a random name no planted
+    symlink can pre-empt), then renamed onto ``path``; a failed write leaves ``path`` as it was."""
+    fd, tmp = tempfile.mkstemp(prefix=".ferry-", suffix=os.path.splitext(path)[1],
+                               dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def letterbox(img: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
@@ -411,7 +424,8 @@ class VideoSink:
         if ext.lower() not in self._FOURCC:
             raise OverlayError("video output {} must end in one of {}".format(path, sorted(self._FOURCC)))
         self.path, self.fps = path, float(fps) if fps and fps > 0 else 30.0
-        self._tmp = root + ".partial" + ext
+        fd, self._tmp = tempfile.mkstemp(prefix=".ferry-", suffix=ext, dir=os.path.dirname(os.path.abspath(path)))
+        os.close(fd)  # an exclusive, random name beside the output; renamed onto it on close()
         self._fourcc = cv2.VideoWriter_fourcc(*self._FOURCC[ext.lower()])
         self._writer = None  # type: Optional[cv2.VideoWriter]
         self.frames = 0
@@ -433,6 +447,8 @@ class VideoSink:
             self._writer.release()
             self._writer = None
             os.replace(self._tmp, self.path)
+        elif os.path.exists(self._tmp):  # no frame was written: no output, and no temp file left behind
+            os.unlink(self._tmp)
 
 
 # ---------------------------------------------------------------------- live window

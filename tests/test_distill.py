@@ -250,3 +250,65 @@ def test_ddp_with_two_processes(tmp_path: Path) -> None:
     r0 = next(r for r in rows if r["rank"] == 0)
     assert math.isfinite(r0["loss"])
     assert rows[0]["wsum"] == pytest.approx(rows[1]["wsum"], rel=1e-6)  # DDP keeps replicas identical
+
+
+_SHARDED = textwrap.dedent("""
+    import sys, numpy as np, torch
+    from pathlib import Path
+    from models.artifact import Artifact
+    from optimize import augment, trainer
+    from optimize.kd import LogitCache, TeacherSignal
+    trainer.init_distributed()
+    x = np.random.default_rng(0).integers(0, 256, (37, 48, 48), dtype=np.uint8)  # 37: shards of unequal size
+    LogitCache.build(TeacherSignal.of([Artifact.load(sys.argv[1])], "flip"), x, augment.AugConfig(), 0, 2,
+                     Path(sys.argv[2]))
+""")
+
+
+@pytest.mark.slow
+def test_cache_sharded_over_two_processes_equals_the_single_process_cache(tmp_path: Path) -> None:
+    import socket
+
+    t = _teacher(tmp_path)
+    script = tmp_path / "shard.py"
+    script.write_text(_SHARDED)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                          "--master_addr", "127.0.0.1", "--master_port", str(port), str(script), str(t.path),
+                          str(tmp_path / "sharded")], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    single = _cache([t], np.random.default_rng(0).integers(0, 256, (37, 48, 48), dtype=np.uint8),
+                    tmp_path / "single", epochs=2, tta="flip")
+    sharded = LogitCache.build(TeacherSignal.of([t], "flip"), np.random.default_rng(0).integers(
+        0, 256, (37, 48, 48), dtype=np.uint8), augment.AugConfig(), 0, 2, tmp_path / "sharded")
+    root = Path(sharded.roots[0])
+    assert sorted(f.name for f in root.iterdir()) == ["epoch_0000.safetensors", "epoch_0001.safetensors",
+                                                      "meta.json"]  # the shards were joined and removed
+    for e in (0, 1):
+        torch.testing.assert_close(sharded.logits(e), single.logits(e), rtol=1e-5, atol=1e-5)
+        assert torch.equal(sharded.params(e), single.params(e))
+
+
+@pytest.mark.slow
+def test_one_cache_serves_students_of_every_input_size(tmp_path: Path) -> None:
+    """The cache is keyed on the source faces: a 64-px student reads the files a 48-px student's run built."""
+    from ferry import synthetic
+    from ferry.splits import DataConfig
+    from optimize.distill import DistillConfig, distill
+    from optimize.teacher import ModelConfig
+
+    root = synthetic.generate(tmp_path / "embedded", train_per_class=10, test_per_class=3)
+    t = _teacher(tmp_path)
+    runs = []
+    for size in (48, 64):
+        cfg = DistillConfig(name=f"s{size}", student=ModelConfig(arch="fer_vgg", input_size=size, model_kwargs={
+            "widths": [4, 8], "depth": 1}), cache_dir=str(tmp_path / "cache"), teacher_tta="flip",
+            data=DataConfig(source=str(root), val_fraction=0.2), loop=trainer.LoopConfig(epochs=1, batch_size=16,
+                                                                                        threads=1))
+        runs.append(distill(t, cfg, tmp_path / f"out{size}"))
+    assert runs[0].metrics["cache"]["roots"] == runs[1].metrics["cache"]["roots"]
+    assert len(list((tmp_path / "cache").glob("members/*/epoch_*.safetensors"))) == 1
+    assert runs[1].preprocessing["size"] == [64, 64]
