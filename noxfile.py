@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -53,18 +54,29 @@ def _py38() -> str:
     return str(found[-1]) if found else "3.8"
 
 
-ROBOT_DEPS = ("numpy", "opencv-python-headless>=4.8,<5", "onnxruntime", "pytest>=8", "pytest-timeout>=2.3")
+TEST_DEPS = ("pytest>=8", "pytest-timeout>=2.3")
 
 
 @nox.session(python=_py38(), venv_backend="venv")
 def robot38(session: nox.Session) -> None:
-    """Run the robot runtime's tests on Python 3.8 (ROS Noetic) with numpy, opencv and onnxruntime only."""
-    session.install(*ROBOT_DEPS)
+    """Install the ferry-robot wheel into a fresh Python 3.8 venv (ROS Noetic's) and run the runtime's tests on it."""
+    dist = Path(session.create_tmp()) / "dist"
+    shutil.rmtree(dist, ignore_errors=True)
+    session.run(_env(session), "-m", "export.runtime_wheel", "--out", str(dist), external=True)
+    session.install(*map(str, dist.glob("ferry_robot-*.whl")))  # its own dependencies: numpy, opencv, onnxruntime
+    session.install(*TEST_DEPS)
     if (DEBIAN_DIST / "rospy").is_dir():  # Debian's rospy is pure Python: the ROS tests run on 3.8 too
         site = session.run("python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])",
                            silent=True).strip()
         (Path(site) / "debian-ros.pth").write_text(str(DEBIAN_DIST) + "\n")
-    session.run("python", "tests/robot38_check.py", *session.posargs, env={"PYTHONHASHSEED": "0"})
+    session.run("python", "tests/robot38_check.py", *session.posargs,
+                env={"PYTHONHASHSEED": "0", "FERRY_ROBOT_INSTALLED": "1"})
+
+
+@nox.session(python=False)
+def wheel(session: nox.Session) -> None:
+    """Build the robot runtime's wheel (ferry-robot, Python >= 3.8, no torch) with the current release: -- --out DIR."""
+    _stage(session, "export.runtime_wheel")
 
 
 @nox.session(python=False)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ferry.io import sha256_file
+import ferry_robot
 from ferry_robot import tta as tta_mod
 from ferry_robot.bundle import FORMAT, MANIFEST, BundleError, load_bundle, validate_manifest
 from ferry_robot.detect import MODELS_DIR, YUNET_FILE, YUNET_SHA256, DetectConfig
@@ -108,6 +109,7 @@ def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
                     "verdict": verdict["verdict"], "checks": verdict["checks"], "warnings": verdict["warnings"],
                     "limits": {k: prof[k] for k in ("cpu", "budget", "latency", "accuracy")}},
         "lineage": lineage,
+        "runtime": {"name": "ferry-robot", "version": ferry_robot.__version__},  # the runtime it was checked with
         "source_artifact": {"name": art.name, "stage": art.stage, "sha256": art.sha256,
                             "versions": art.versions},
     }

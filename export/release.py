@@ -1,7 +1,7 @@
 """``nox -s release``: write the release bundle of the best artifact that passed the profile's gate.
 
-``python -m export.release [--report reports/profile/profile.json] [--out models/release/fer2013] [--name NAME]
-[--artifact NAME_OR_SHA] [--current]``
+``python -m export.release [--report reports/profile/profile.json] [--out models/release/NAME] [--name NAME]
+[--artifact NAME_OR_SHA] [--current]`` (``--out`` defaults to ``models/release/<the released artifact's name>``)
 
 ``--current`` then points ``<out's folder>/current`` at the new bundle (atomically, after the bundle loads with the
 runtime's own reader), as ``ferry-robot --model models/release/current`` and ``nox -s ship`` expect; the previous
@@ -26,7 +26,7 @@ from models.artifact import Artifact, ArtifactError
 from profiles.gate import best
 
 log = logging.getLogger(__name__)
-DEFAULT_OUT = "models/release/fer2013"
+RELEASES = Path("models/release")  # a bundle per release, and the ``current`` link the robot reads
 
 
 class ReleaseError(ValueError):
@@ -52,11 +52,13 @@ def choose(report: dict[str, Any], which: str | None = None) -> dict[str, Any]:
     return chosen
 
 
-def release(report_path: Path, out_dir: Path, name: str | None = None, which: str | None = None) -> Path:
+def release(report_path: Path, out_dir: Path | None, name: str | None = None, which: str | None = None) -> Path:
+    """Bundle the chosen artifact into ``out_dir`` (None: ``models/release/<name or the artifact's name>``)."""
     from export.bundle import write_bundle
 
     report = json.loads(report_path.read_text())
     chosen = choose(report, which)
+    out_dir = out_dir or RELEASES / (name or chosen["name"])
     art = Artifact.load(chosen["path"])  # verifies the file still has the measured sha256
     out = write_bundle(art, chosen, report, out_dir, name, tta=chosen.get("tta", "none"))
     a = chosen["accuracy"]
@@ -87,7 +89,7 @@ def point_current(bundle: Path) -> Path:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ferry-release", description=__doc__.splitlines()[0])
     ap.add_argument("--report", default="reports/profile/profile.json", help="profile.json from profiles.run")
-    ap.add_argument("--out", default=DEFAULT_OUT, help="bundle folder to write (replaced atomically)")
+    ap.add_argument("--out", help="bundle folder to write (replaced atomically; default models/release/NAME)")
     ap.add_argument("--name", help="bundle name (default: the artifact's name)")
     ap.add_argument("--artifact", help="release this passing artifact (name or sha256 prefix) instead of the best")
     ap.add_argument("--current", action="store_true", help="point <out's folder>/current at the new bundle")
@@ -98,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("release: %s does not exist; run `nox -s profile` first", report)
         return 2
     try:
-        out = release(report, Path(args.out), args.name, args.artifact)
+        out = release(report, Path(args.out) if args.out else None, args.name, args.artifact)
         if args.current:
             point_current(out)
     except ReleaseError as e:

@@ -1,7 +1,14 @@
 """``nox -s ship -- --to DEST``: install a release bundle on a robot, atomically, keeping earlier releases.
 
-``python -m export.ship --to DEST [--bundle models/release/fer2013] [--create] [--rollback] [--status]
-[--ssh-config FILE] [--bwlimit KBITS] [--remote-python CMD]``
+``python -m export.ship --to DEST [--bundle models/release/current] [--create] [--rollback] [--status]
+[--ssh-config FILE] [--bwlimit KBITS] [--remote-python CMD] [--runtime dist/ferry_robot-V-py3-none-any.whl]``
+
+``--runtime WHEEL`` brings the runtime along: the wheel is uploaded, checked by sha256 and installed with the
+robot's Python into ``DEST/runtime/lib`` (``pip install --target``, no dependencies: numpy, opencv and onnxruntime
+are that Python's own), kept only if it imports there; the new bundle is then checked with it. The robot runs it as
+``PYTHONPATH=DEST/runtime/lib python3 -m ferry_robot.ros_node`` (or ``roslaunch ferry_ros emotions.launch``
+with ``python:="env PYTHONPATH=DEST/runtime/lib python3"``). A bundle checked with a newer runtime than the robot
+has is refused by the robot's reader, with the upgrade command.
 
 DEST is a local folder or ``[user@]host:path`` (OpenSSH's ``ssh``/``scp``; host keys are checked as your ssh
 config says — this tool never turns that off; it adds ``BatchMode=yes`` so it never prompts). A DEST that does not
@@ -51,7 +58,7 @@ from ferry_robot.bundle import MANIFEST, BundleError, load_bundle
 
 log = logging.getLogger(__name__)
 SUMS = "SHA256SUMS"
-DEFAULT_BUNDLE = "models/release/fer2013"
+DEFAULT_BUNDLE = "models/release/current"
 
 # One script for both sides: ``sh -c SCRIPT ferry-ship CMD ROOT ...`` here, ``ssh HOST sh -s -- CMD ROOT ...`` there.
 # ``commit`` and ``rollback`` end with the robot's Python command (its words as separate arguments), which runs the
@@ -77,10 +84,13 @@ verify() {  # verify DIR: DIR's files match its SHA256SUMS (else $why says which
     why=$(cd "$1" && sha256sum -c --strict --quiet SHA256SUMS 2>&1) && return 0
     why=$(printf '%s' "$why" | tr '\n' ' '); return 1
 }
+rtpath() {  # the shipped runtime (ship --runtime) comes first on the reader's path when there is one
+    if [ -d "$PWD/runtime/lib" ]; then echo "$PWD/runtime/lib${PYTHONPATH:+:$PYTHONPATH}"; else echo "${PYTHONPATH:-}"; fi
+}
 loads() {  # loads DIR PYTHON...: the robot's reader accepts DIR (else $why says why)
     d=$1; shift
     [ $# -gt 0 ] || die "no Python command given for the robot's bundle reader"
-    why=$("$@" -c "$READER" "$d" 2>&1) && return 0
+    why=$(PYTHONPATH=$(rtpath) "$@" -c "$READER" "$d" 2>&1) && return 0
     why="$*: $(printf '%s' "$why" | tr '\n' ' ')"; return 1
 }
 flip() {  # flip current to releases/$1, previous to the old current (previous first: a kill between is harmless)
@@ -126,6 +136,22 @@ commit)  # commit ROOT ID STAGING_NAME PYTHON...
     fi
     flip "$id"
     ;;
+runtime)  # runtime ROOT STAGING_NAME WHEEL SHA256 PYTHON...: install the wheel into ROOT/runtime/lib
+    st=".staging/$3"; whl=$4; sha=$5; shift 5
+    [ -f "$st/$whl" ] || die "staged wheel $root/$st/$whl is missing"
+    got=$(sha256sum "$st/$whl" | cut -d' ' -f1)
+    [ "$got" = "$sha" ] || { rm -rf -- "$st"; die "checksum mismatch for the staged wheel $whl; runtime unchanged"; }
+    mkdir -p runtime; rm -rf runtime/.lib.new runtime/.lib.old
+    why=$("$@" -m pip install --quiet --no-deps --no-compile --disable-pip-version-check --target runtime/.lib.new \
+          "$st/$whl" 2>&1) || { rm -rf runtime/.lib.new "$st"; die "pip could not install $whl with $* ($(printf '%s' "$why" | tr '\n' ' ')); runtime unchanged"; }
+    ver=$(PYTHONPATH="$PWD/runtime/.lib.new" "$@" -c "import ferry_robot.pipeline, ferry_robot.ros_node, ferry_robot; print(ferry_robot.__version__)" 2>&1) || {
+        rm -rf runtime/.lib.new "$st"
+        die "the shipped runtime does not import with $* ($(printf '%s' "$ver" | tr '\n' ' ')): install numpy, opencv-python-headless<5 and onnxruntime for that Python; runtime unchanged"; }
+    [ -d runtime/lib ] && mv -T runtime/lib runtime/.lib.old
+    mv -T runtime/.lib.new runtime/lib; rm -rf runtime/.lib.old "$st"
+    printf 'runtime=%s\n' "$ver"
+    exit 0
+    ;;
 rollback)  # rollback ROOT PYTHON...
     shift 2
     prev=$(readlink previous 2>/dev/null) || die "no previous release at $root (nothing to roll back to)"
@@ -140,6 +166,9 @@ status)
     ;;
 *) die "unknown command $cmd" ;;
 esac
+if [ -f runtime/lib/ferry_robot/__init__.py ]; then
+    printf 'runtime=%s\n' "$(sed -n 's/^__version__ = "\(.*\)"/\1/p' runtime/lib/ferry_robot/__init__.py)"
+fi
 printf 'current=%s\n' "$(readlink current 2>/dev/null || true)"
 printf 'previous=%s\n' "$(readlink previous 2>/dev/null || true)"
 for r in releases/*; do [ -d "$r" ] && printf 'release=%s\n' "${r#releases/}"; done
@@ -255,6 +284,8 @@ def _remote(target: Target, cfg: ShipConfig, *args: str) -> dict[str, Any]:
             state[k] = v or None
         elif k == "created":
             state["created"] = True
+        elif k == "runtime":
+            state["runtime"] = v
     return state
 
 
@@ -291,11 +322,31 @@ def _files(b: Any) -> list[str]:
     return names
 
 
-def ship(bundle_dir: str | Path, dest: str, cfg: ShipConfig = ShipConfig(), *, create: bool = False) -> dict[str, Any]:
+def install_runtime(target: Target, wheel: Path, cfg: ShipConfig, create: bool = False) -> str:
+    """Install (or upgrade) the ``ferry-robot`` wheel at ``target``'s ``runtime/lib`` with the robot's Python
+    (``pip --target``, no dependencies: numpy, opencv and onnxruntime are the robot Python's own); the old runtime
+    stays until the new one imports there. Returns the installed version."""
+    wheel = Path(wheel)
+    if not (wheel.is_file() and wheel.name.startswith("ferry_robot-") and wheel.suffix == ".whl"):
+        raise ShipInputError(f"--runtime {wheel}: not a ferry_robot-*.whl file; build it with `nox -s wheel`")
+    staging = f"runtime.{secrets.token_hex(4)}"
+    _remote(target, cfg, "prepare", target.path, staging, "1" if create else "0")
+    _upload(target, cfg, [wheel], staging)
+    state = _remote(target, cfg, "runtime", target.path, staging, wheel.name, sha256_file(wheel), *_reader(target, cfg))
+    log.info("ship: runtime %s installed at %s/runtime/lib", state.get("runtime"), target)
+    return str(state.get("runtime"))
+
+
+def ship(bundle_dir: str | Path, dest: str, cfg: ShipConfig = ShipConfig(), *, create: bool = False,
+         runtime: str | Path | None = None) -> dict[str, Any]:
     """Install the bundle at ``dest`` and make it current; returns the target's state after the flip.
 
-    ``create``: make ``dest`` when it does not exist (otherwise that is a :class:`ShipInputError`)."""
+    ``create``: make ``dest`` when it does not exist (otherwise that is a :class:`ShipInputError`). ``runtime``: a
+    ``ferry_robot-*.whl`` installed first at ``dest/runtime/lib``; the receiver then checks the bundle with it."""
     target = Target.parse(dest)
+    if runtime is not None:
+        install_runtime(target, Path(runtime), cfg, create)
+        create = False
     try:
         b = load_bundle(str(bundle_dir))  # size + sha256 of model.onnx against the manifest
     except BundleError as e:
@@ -351,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--status", action="store_true", help="print current/previous/releases at DEST")
     ap.add_argument("--ssh-config", help="ssh -F FILE (host alias, port, identity, known_hosts)")
     ap.add_argument("--bwlimit", type=int, metavar="KBITS", help="limit the upload to KBITS Kbit/s (scp -l)")
+    ap.add_argument("--runtime", metavar="WHEEL", help="also install this ferry_robot-*.whl (nox -s wheel) at "
+                    "DEST/runtime/lib with the robot's Python; the robot runs it with PYTHONPATH=DEST/runtime/lib")
     ap.add_argument("--remote-python", default="python3", metavar="CMD",
                     help="the robot's Python that has ferry_robot, for its bundle reader (default: python3)")
     args = ap.parse_args(argv)
@@ -362,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.status:
             state = status(args.to, cfg)
         else:
-            state = ship(args.bundle, args.to, cfg, create=args.create)
+            state = ship(args.bundle, args.to, cfg, create=args.create, runtime=args.runtime)
     except ShipInputError as e:
         log.error("ship: %s", e)
         return 2

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 from ferry_robot import tta as tta_mod
 from ferry_robot.detect import sha256_of
@@ -178,8 +178,32 @@ def validate_manifest(m: Dict[str, Any], where: str = "manifest") -> None:
         problems += _detector_problems(m["detector"])
     if "tta" in m:
         problems += _tta_problems(m["tta"])
+    if "runtime" in m:
+        problems += runtime_problems(m["runtime"])
     if problems:
         raise BundleError("{}: {}".format(where, "; ".join(problems)))
+
+
+def _version(v: str) -> Tuple[int, ...]:
+    return tuple(int(x) for x in v.split("."))
+
+
+def runtime_problems(r: Any) -> List[str]:
+    """A manifest's ``runtime`` block: ``{"name": "ferry-robot", "version": V}``, the runtime the bundle was
+    checked with; this runtime must be at least that version (an older robot runtime is told to upgrade)."""
+    from ferry_robot import __version__
+
+    if not isinstance(r, dict) or not isinstance(r.get("version"), str):
+        return ["runtime must be an object with a version string, got {!r}".format(r)]
+    try:
+        need = _version(r["version"])
+    except ValueError:
+        return ["runtime.version {!r} is not a dotted version".format(r["version"])]
+    if _version(__version__) < need:
+        return ["this bundle was checked with ferry-robot {}, and this runtime is {} (older): upgrade the robot's "
+                "runtime (nox -s ship -- --to DEST --runtime dist/ferry_robot-{}-py3-none-any.whl)".format(
+                    r["version"], __version__, r["version"])]
+    return []
 
 
 class Bundle(object):

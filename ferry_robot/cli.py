@@ -48,15 +48,24 @@ class UsageError(Exception):
     """Bad input the user can fix; the message names the input and says how. Exit status 2."""
 
 
+PACKAGED_BUNDLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "release")  # in the ferry-robot wheel
+
+
 def default_bundle() -> str:
-    """models/release/current, relative to the working directory, else to the source checkout."""
+    """$FERRY_BUNDLE, else models/release/current relative to the working directory, else to the source checkout,
+    else the release bundle packed into the installed ``ferry-robot`` wheel."""
+    env = os.environ.get("FERRY_BUNDLE")
+    if env:
+        return env
     for base in (os.getcwd(), _REPO):
         p = os.path.join(base, DEFAULT_BUNDLE)
         if os.path.isdir(p):
             return p
-    raise UsageError("no --model given and no release bundle at {} (looked in {} and {}); pass --model BUNDLE_DIR "
-                     "(a folder with model.onnx + manifest.json) or commit a release bundle at {}".format(
-                         DEFAULT_BUNDLE, os.getcwd(), _REPO, DEFAULT_BUNDLE))
+    if os.path.isfile(os.path.join(PACKAGED_BUNDLE, "manifest.json")):
+        return PACKAGED_BUNDLE
+    raise UsageError("no --model given and no release bundle at {} (looked in {} and {}, and in the installed "
+                     "wheel); pass --model BUNDLE_DIR (a folder with model.onnx + manifest.json), set FERRY_BUNDLE, "
+                     "or commit a release bundle at {}".format(DEFAULT_BUNDLE, os.getcwd(), _REPO, DEFAULT_BUNDLE))
 
 
 class _Parser(argparse.ArgumentParser):

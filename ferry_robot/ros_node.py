@@ -6,6 +6,7 @@ Run (ROS Noetic / Debian's rospy)::
 
 Topics (all names are private parameters, defaults shown):
 
+- ``~rate`` = 0: process at most this many frames per second (0: every frame the worker gets to)
 - detector: ``~detector`` = ``yunet`` (the bundle's, else the vendored file; ``haar``: the paper's cascade),
   ``~detect_width`` = -1 (the bundle's), ``~align`` = false (rotate faces upright from YuNet's eye landmarks; see
   docs/bench/robot.md)
@@ -77,6 +78,7 @@ class NodeConfig:
     queue_size: int = 1  # frames waiting for the worker (older ones are dropped)
     max_age: float = 0.5  # s; frames older than this when the worker gets to them are dropped
     master_check: float = 1.0  # s between master liveness checks
+    rate: float = 0.0  # Hz: process at most this many frames per second (0 = every frame the worker gets to)
     head_enabled: bool = True
     torso_enabled: bool = True
 
@@ -267,6 +269,8 @@ class EmotionNode:
         self.JointTrajectory, self.JointTrajectoryPoint = JointTrajectory, JointTrajectoryPoint
         self.cfg, self.pipeline, self.head, self.torso = cfg, pipeline, head, torso
         self.queue = LatestQueue(cfg.queue_size)
+        self._last_t = None  # type: Optional[float]
+        self.throttled = 0  # frames skipped by ~rate
         self.stop = threading.Event()
         self.processed = self.stale = self.bad = 0
         self._main_id = None  # type: Optional[int]
@@ -332,6 +336,9 @@ class EmotionNode:
         from ferry_robot.pipeline import BadFrame
         from ferry_robot.rosimg import BadImage, bgr_to_image, image_to_bgr
 
+        if self.cfg.rate > 0 and self._last_t is not None and received - self._last_t < 1.0 / self.cfg.rate:
+            self.throttled += 1
+            return False
         age = self._age(received, msg)
         if age > self.cfg.max_age:
             self.stale += 1
@@ -347,6 +354,7 @@ class EmotionNode:
                 self.cfg.image_topic, e, self.bad))
             return False
         self.processed += 1
+        self._last_t = received
         main = main_face(res.faces, self._main_id)
         self._main_id = main.track_id if main is not None else None
         stamp = msg.header.stamp.to_sec()

@@ -4,6 +4,8 @@
 2. Imports each of them (catches 3.9+ stdlib APIs and runtime annotations evaluated at import, and any import of
    torch, onnx or ferry/ training code), and checks that none pulled in torch/onnx/tqdm; reports whether this
    OpenCV has ``cv2.FaceDetectorYN`` (YuNet, the default detector) and loads the vendored model with it.
+   With FERRY_ROBOT_INSTALLED=1 (``nox -s robot38``) it checks the installed ``ferry-robot`` wheel, not the
+   checkout: the checkout is kept off ``sys.path`` and the ROS node's subprocess.
 3. Runs the runtime tests (tests/test_robot_*.py) without conftest.py (the training suite's). The ROS tests run
    too when rospy imports (Debian's rospy is pure Python: the nox session adds it with a debian-ros.pth) and skip
    with the reason otherwise; the training-parity test skips (no torch here).
@@ -24,8 +26,17 @@ FORBIDDEN = ("torch", "onnx", "tqdm", "timm", "ferry", "optimize", "export", "pr
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    sys.path.insert(0, REPO)
-    pkg = os.path.join(REPO, "ferry_robot")
+    installed = os.environ.get("FERRY_ROBOT_INSTALLED") == "1"  # nox -s robot38: the ferry-robot wheel
+    if not installed:
+        sys.path.insert(0, REPO)
+    import ferry_robot
+
+    pkg = os.path.dirname(os.path.abspath(ferry_robot.__file__))
+    if installed and os.path.abspath(pkg).startswith(REPO + os.sep):
+        print("robot38: ferry_robot was imported from the checkout ({}), not the installed wheel".format(pkg),
+              file=sys.stderr)
+        return 1
+    print("robot38: ferry_robot {} from {}".format(ferry_robot.__version__, pkg))
     mods = sorted(f[:-3] for f in os.listdir(pkg) if f.endswith(".py"))
     for m in mods:
         src = os.path.join(pkg, m + ".py")

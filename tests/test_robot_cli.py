@@ -76,6 +76,8 @@ def test_missing_inputs_exit_2_with_the_fix(tmp_path, monkeypatch, caplog) -> No
     assert "no such file" in caplog.text
     monkeypatch.chdir(str(tmp_path))
     monkeypatch.setattr(cli, "_REPO", str(tmp_path))
+    monkeypatch.setattr(cli, "PACKAGED_BUNDLE", str(tmp_path / "no-wheel-bundle"))
+    monkeypatch.delenv("FERRY_BUNDLE", raising=False)
     img = str(tmp_path / "x.png")
     cv2.imwrite(img, np.zeros((64, 64, 3), np.uint8))
     assert cli.main(["--image", img]) == 2
@@ -84,6 +86,22 @@ def test_missing_inputs_exit_2_with_the_fix(tmp_path, monkeypatch, caplog) -> No
     assert "manifest.json" in caplog.text
     with pytest.raises(SystemExit):
         cli.main(["--model", TINY_BUNDLE])  # no source: argparse error
+
+
+def test_default_bundle_order_env_then_checkout_then_the_wheels_own(tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(str(tmp_path))
+    monkeypatch.setattr(cli, "_REPO", str(tmp_path / "checkout"))
+    packed = tmp_path / "site" / "release"
+    packed.mkdir(parents=True)
+    (packed / "manifest.json").write_text("{}")
+    monkeypatch.setattr(cli, "PACKAGED_BUNDLE", str(packed))
+    monkeypatch.delenv("FERRY_BUNDLE", raising=False)
+    assert cli.default_bundle() == str(packed)  # an installed wheel with no checkout around it
+    current = tmp_path / "models" / "release" / "current"
+    current.mkdir(parents=True)
+    assert cli.default_bundle() == os.path.join(str(tmp_path), "models", "release", "current")
+    monkeypatch.setenv("FERRY_BUNDLE", "/some/bundle")
+    assert cli.default_bundle() == "/some/bundle"
 
 
 def test_detector_choice_and_check(tmp_path, capsys) -> None:

@@ -36,6 +36,10 @@ if shutil.which("rosmaster") is None:  # pragma: no cover
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
+# robot38 runs these tests against the installed ferry-robot wheel: then the node must not import the checkout
+INSTALLED = os.environ.get("FERRY_ROBOT_INSTALLED") == "1"
+RUNTIME_PATH = [] if INSTALLED else [REPO]
+RUNTIME_CWD = HERE if INSTALLED else REPO
 
 
 def free_port() -> int:
@@ -76,7 +80,7 @@ def ros_env(master: Master) -> dict:
     env = dict(os.environ)
     env.update(ROS_MASTER_URI=master.uri, ROS_HOSTNAME="127.0.0.1", ROS_HOME=master.log_dir,
                ROS_LOG_DIR=master.log_dir, PYTHONUNBUFFERED="1")
-    env["PYTHONPATH"] = os.pathsep.join([REPO, HERE] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    env["PYTHONPATH"] = os.pathsep.join(RUNTIME_PATH + [HERE] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     return env
 
 
@@ -95,7 +99,7 @@ class Node:
         cmd = [sys.executable, "-m", "ferry_robot.ros_node", "--model", TINY_BUNDLE, "_detect_every:=1",
                "_max_age:=30.0", "_master_check:=0.3", "_head_min_interval:=0.0", "_threads:=1"] + list(params)
         self.proc = subprocess.Popen(cmd, env=ros_env(master), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     cwd=REPO)
+                                     cwd=RUNTIME_CWD)
         self.lines = []  # type: list
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -212,3 +216,43 @@ def test_node_started_before_the_master_waits_for_it(tmp_path, face_image) -> No
         m.stop()
     assert out["missing"] == [], log[-3000:]
     assert "waiting for the ROS master" in log and rc == 0
+
+
+LAUNCH_PKG = os.path.join(REPO, "ros")  # ROS_PACKAGE_PATH root that holds ros/ferry_ros (package.xml, launch/)
+
+
+@pytest.mark.skipif(shutil.which("roslaunch") is None, reason="roslaunch not installed (apt-get install "
+                                                               "python3-roslaunch)")
+def test_roslaunch_starts_the_node_from_the_launch_file(master, face_image) -> None:
+    """`roslaunch ferry_ros emotions.launch` (Debian's roslaunch, a real master): frames in, results out."""
+    env = ros_env(master)
+    env["ROS_PACKAGE_PATH"] = LAUNCH_PKG
+    cmd = ["roslaunch", "ferry_ros", "emotions.launch", "model:=" + TINY_BUNDLE, "python:=" + sys.executable,
+           "detect_every:=1", "threads:=1", "max_age:=30.0", "rate:=0", "torso:=false"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=RUNTIME_CWD)
+    lines = []  # type: list
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, b"")), daemon=True)
+    reader.start()
+    try:
+        deadline = time.time() + 90
+        while b"ferry: tiny-fixture" not in b"".join(lines):
+            if proc.poll() is not None or time.time() > deadline:
+                pytest.fail("roslaunch never started the node:\n" + b"".join(lines).decode(errors="replace")[-3000:])
+            time.sleep(0.1)
+        out = client(master, face_image)
+        params = xmlrpc.client.ServerProxy(master.uri).getParam("/test", "/ferry_emotion")[2]
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        reader.join(5)
+    log = b"".join(lines).decode(errors="replace")
+    assert out["missing"] == [], (out, log[-3000:])
+    assert out["annotated"]["shape"] == [480, 640, 3]
+    assert len(out["results"]["faces"]) == 1 and out["results"]["faces"][0]["label"]
+    assert params["detect_every"] == 1 and params["torso_enabled"] is False and params["head_enabled"] is True
+    assert params["model"] == TINY_BUNDLE and params["rate"] == 0.0

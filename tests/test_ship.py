@@ -578,3 +578,46 @@ def test_ssh_kill_mid_transfer_keeps_previous(sshd, tmp_path, two_bundles):
     ship(big, f"robot:{dest}", ShipConfig(ssh_config=cfg, remote_python=ROBOT_PY))
     assert current_name(dest) == "fer-big"
     assert not any((dest / ".staging").iterdir())
+
+
+@pytest.fixture(scope="module")
+def runtime_wheel(tmp_path_factory):
+    from export.runtime_wheel import build
+
+    return build(tmp_path_factory.mktemp("dist"), bundle=None)
+
+
+@pytest.mark.slow
+def test_ship_brings_the_runtime_along(tmp_path, two_bundles, runtime_wheel):
+    """--runtime installs the wheel at DEST/runtime/lib with the robot's Python; the reader then checks with it."""
+    import ferry_robot
+
+    b1, _ = two_bundles
+    dest = tmp_path / "robot"
+    state = ship(b1, str(dest), ShipConfig(), create=True, runtime=runtime_wheel)
+    assert state["runtime"] == ferry_robot.__version__ and current_name(dest) == "fer-one"
+    assert (dest / "runtime" / "lib" / "ferry_robot" / "release").is_dir() is False  # built --no-bundle
+    assert (dest / "runtime" / "lib" / "ferry_robot" / "ros_node.py").is_file()
+    assert status(str(dest))["runtime"] == ferry_robot.__version__
+    assert not list((dest / ".staging").iterdir())  # the wheel's staging is gone
+    # the robot's Python finds the shipped runtime first
+    r = subprocess.run([sys.executable, "-c", "import ferry_robot; print(ferry_robot.__file__)"],
+                       env={**os.environ, "PYTHONPATH": str(dest / "runtime" / "lib")}, capture_output=True, text=True,
+                       cwd=str(tmp_path))  # as on the robot: no checkout in the working directory
+    assert r.stdout.strip().startswith(str(dest / "runtime" / "lib"))
+
+
+def test_ship_runtime_refuses_a_file_that_is_not_the_wheel(tmp_path, two_bundles):
+    other = tmp_path / "numpy-1.0-py3-none-any.whl"
+    other.write_bytes(b"x")
+    with pytest.raises(ShipInputError, match="ferry_robot-"):
+        ship(two_bundles[0], str(tmp_path / "robot"), ShipConfig(), create=True, runtime=other)
+
+
+def test_a_bundle_checked_with_a_newer_runtime_is_refused_with_the_upgrade(tmp_path):
+    b = make_bundle(tmp_path / "b", "fer-new", b"new" * 100)
+    m = json.loads((b / "manifest.json").read_text())
+    m["runtime"] = {"name": "ferry-robot", "version": "99.0.0"}
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ShipInputError, match=r"checked with ferry-robot 99\.0\.0.*older.*--runtime"):
+        ship(b, str(tmp_path / "robot"), ShipConfig(), create=True)

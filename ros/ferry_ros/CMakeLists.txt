@@ -1,0 +1,6 @@
+cmake_minimum_required(VERSION 3.0.2)
+project(ferry_ros)
+find_package(catkin REQUIRED)
+catkin_package()
+catkin_install_python(PROGRAMS scripts/emotion_node DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+install(DIRECTORY launch DESTINATION ${CATKIN_PACKAGE_SHARE_DESTINATION})
