@@ -57,6 +57,9 @@ def release(report_path: Path, out_dir: Path | None, name: str | None = None, wh
     from export.bundle import write_bundle
 
     report = json.loads(report_path.read_text())
+    if report.get("embedded_default"):
+        raise ReleaseError(f"{report_path}: measured on the embedded default (drawn faces), not FER2013; rerun "
+                           f"`nox -s profile -- --data DIR` before releasing")
     chosen = choose(report, which)
     out_dir = out_dir or RELEASES / (name or chosen["name"])
     art = Artifact.load(chosen["path"])  # verifies the file still has the measured sha256

@@ -78,13 +78,19 @@ def _drop_check(label: str, pair: dict[str, Any] | None, limit: float | None, le
                  f"point {-pair['diff']:+.4f})", round(drop_hi, 6), limit, "", drop_hi <= limit, suggestion)
 
 
+ACCURACY_CHECKS = ("accuracy", "recall ", "paired drop vs ")  # the checks that measure faces, not the machine
+
+
 def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | None = None,
          parent: dict[str, Any] | None = None, *, teacher_expected: bool = False,
-         parent_expected: bool = False) -> Verdict:
+         parent_expected: bool = False, embedded: bool = False) -> Verdict:
     """Verdict for one measurement record (from :func:`profiles.measure.measure`).
 
     ``teacher``/``parent`` are :func:`profiles.measure.paired` results with the teacher/parent as reference;
     ``*_expected`` says the lineage has one, so a missing comparison is a violation rather than not applicable.
+    ``embedded``: accuracy was measured on the embedded default (drawn faces), which says nothing about real faces:
+    the accuracy checks are then reported as warnings, and only the machine's checks (size, memory, latency,
+    frame) gate — a fresh clone's ``nox -s distill`` then ``nox -s profile`` ends with an artifact that would ship.
     """
     checks: list[Check] = []
     warnings: list[str] = []
@@ -182,6 +188,12 @@ def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | N
         if load is not None and load > 0.5 * len(pinned or [1]):
             warnings.append(f"host load average {load} on {len(pinned)} pinned core(s) during the latency run: "
                             f"other work competed; latency is pessimistic, rerun on an idle host")
+    if embedded:
+        faces = [c for c in checks if c.check.startswith(ACCURACY_CHECKS)]
+        checks = [c for c in checks if c not in faces]
+        warnings += [f"embedded default data (not gated): {c}" for c in faces if not c.ok]
+        warnings.append(f"accuracy measured on the embedded default ({len(faces)} checks not gated): pass --data "
+                        f"DIR (FER2013) for figures that mean something")
     passed = all(c.ok for c in checks)
     return Verdict(rec["name"], rec["sha256"], passed, tuple(checks), tuple(warnings))
 

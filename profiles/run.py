@@ -69,7 +69,7 @@ def with_references(arts: list[Artifact], index: list[Artifact]) -> list[Artifac
 
 def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Path | None, out_dir: Path,
                       profile_path: Path | None = None, command: str | None = None,
-                      tta: str = "none") -> dict[str, Any]:
+                      tta: str = "none", embedded: bool = False) -> dict[str, Any]:
     """Measure, pair and gate every artifact; returns the report dict (also written as OUT/profile.json)."""
     from tqdm import tqdm
 
@@ -95,7 +95,7 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
         r["vs_teacher"], r["vs_parent"] = pairs.get("teacher"), pairs.get("parent")
         v = gating.gate(r, profile, r["vs_teacher"], r["vs_parent"], teacher_expected=t_sha is not None,
                         parent_expected=p_sha is not None and profile.accuracy.max_drop_vs_parent is not None
-                        and p_sha in by_sha)
+                        and p_sha in by_sha, embedded=embedded)
         r["verdict"] = v.to_dict()
         log.info("gate: %s: %s", r["name"], v.summary())
         for w in v.warnings:
@@ -110,6 +110,7 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
         "profile": {"name": profile.name, "file": str(profile_path) if profile_path else None,
                     "sha256": sha256_file(profile_path) if profile_path else None, **profile.to_dict()},
         "data": str(data_dir) if data_dir else None,
+        "embedded_default": embedded,
         "host": meas.host_info(profile.cpu.cores),
         "command": command,
         "tta": tta,
@@ -140,6 +141,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         profile = load_profile(args.profile)
         data_dir = resolve_data_dir(args.data)
+        embedded = data_dir is None
+        if embedded:  # the chain's own data on a fresh clone: measured, gated on the machine's checks only
+            from ferry import synthetic
+
+            data_dir = synthetic.ensure_default()
         search = Path(args.search)
         index = discover([search]) if search.exists() else []
         arts = discover([Path(p) if p.endswith(RECORD_SUFFIX) else Path(p + RECORD_SUFFIX) for p in args.artifacts]) \
@@ -150,15 +156,16 @@ def main(argv: list[str] | None = None) -> int:
     if not arts:
         log.error("profile: no artifacts (looked under %s); run the pipeline first or name artifact files", search)
         return 2
-    if data_dir is None:
-        log.warning("profile: no dataset (--data / FER2013_DIR): accuracy is not measured and every gate fails")
+    if embedded:
+        log.warning("profile: no dataset (--data / FER2013_DIR): measuring on the EMBEDDED DEFAULT %s — its "
+                    "accuracy says nothing about real faces and is not gated", data_dir)
     if not args.no_references:
         arts = with_references(arts, index)
     out = Path(args.out)
     import shlex
 
     command = "python -m profiles.run " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
-    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command, args.tta)
+    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command, args.tta, embedded)
     from profiles.report import write_report
 
     paths = write_report(report, out, args.peers)
@@ -174,7 +181,11 @@ def main(argv: list[str] | None = None) -> int:
     log.info("profile: %d/%d artifacts pass %s; report %s", len(passed), len(report["artifacts"]), profile.name,
              paths["markdown"])
     print(json.dumps({"report": str(out / "profile.json"), "markdown": str(paths["markdown"]), "passed": passed,
-                      "release_candidate": report["release_candidate"]}))
+                      "release_candidate": report["release_candidate"], "embedded_default": embedded}))
+    rc = report["release_candidate"]
+    if rc is not None:
+        log.info("profile: would ship %s (%s)%s", rc["name"], rc["path"],
+                 " — measured on the EMBEDDED DEFAULT: run with --data FER2013 before releasing" if embedded else "")
     if not passed:
         verdicts = [gating.Verdict(r["name"], r["sha256"], False,
                                    tuple(gating.Check(**c) for c in r["verdict"]["checks"]))

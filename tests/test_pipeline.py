@@ -106,3 +106,35 @@ def test_main_reports_bad_input_in_one_line_before_training(tmp_path: Path, monk
     errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
     assert len(errors) == 1 and fragment in errors[0] and "\n" not in errors[0], errors
     assert capsys.readouterr().out == ""
+
+
+@pytest.mark.slow
+def test_profile_after_distill_on_the_embedded_default_names_what_would_ship(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, caplog) -> None:
+    """A fresh clone's second command: `nox -s profile` with no dataset measures on the embedded default the chain
+    trained on, gates the machine's checks (accuracy on drawn faces is reported, not gated) and names the artifact
+    that would ship; releasing from such a report is refused."""
+    import json
+
+    from export import release as release_mod
+    from profiles import run as profile_run
+    from profile_fixtures import write_profile
+
+    root = synthetic.generate(tmp_path / "emb", train_per_class=10, test_per_class=3)
+    run(_tiny_recipe(tmp_path, root))
+    monkeypatch.delenv("FER2013_DIR", raising=False)
+    monkeypatch.setattr(synthetic, "DEFAULT_DIR", root)
+    out = tmp_path / "report"
+    with caplog.at_level("INFO"):
+        rc = profile_run.main(["--profile", str(write_profile(tmp_path / "fast.toml", floor=0.99)), "--search",
+                               str(tmp_path / "run"), "--out", str(out)])
+    assert rc == 0, caplog.text[-3000:]
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["embedded_default"] is True and last["release_candidate"] is not None
+    assert "EMBEDDED DEFAULT" in caplog.text and "would ship " + last["release_candidate"]["name"] in caplog.text
+    report = json.loads((out / "profile.json").read_text())
+    rec = next(r for r in report["artifacts"] if r["name"] == last["release_candidate"]["name"])
+    assert rec["accuracy"]["n"] == 21  # measured on the embedded test faces (3 per class)
+    assert any("not gated" in w for w in rec["verdict"]["warnings"])  # a 0.99 floor would fail: reported only
+    with pytest.raises(release_mod.ReleaseError, match="embedded default"):
+        release_mod.release(out / "profile.json", tmp_path / "bundle")
