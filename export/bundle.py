@@ -21,8 +21,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from ferry.io import sha256_file
+import numpy as np
+
 import ferry_robot
+from ferry.io import sha256_file
+from ferry_robot import LABELS, selftest
 from ferry_robot import tta as tta_mod
 from ferry_robot.bundle import FORMAT, MANIFEST, BundleError, load_bundle, validate_manifest
 from ferry_robot.detect import MODELS_DIR, YUNET_FILE, YUNET_SHA256, DetectConfig
@@ -119,6 +122,47 @@ def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
     return m
 
 
+def reference_inputs(report: dict[str, Any], pre: Preprocess, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The self-test's inputs: ``n`` faces at the model's size — PublicTest faces of every class (the report's data
+    set), or drawn faces when the report was measured on the embedded default — and a 320x240 frame with three of
+    them pasted in, for the detector."""
+    from ferry import synthetic
+    from ferry.data import load
+    from ferry_robot.compose import compose_frame
+
+    data = report.get("data")
+    if data and not report.get("embedded_default") and Path(data).exists():
+        test = load(data).split("PublicTest")
+        order = np.argsort(test.keys, kind="stable")
+        picks = [next(i for i in order if test.labels[i] == c) for c in range(len(LABELS))]
+        picks += [i for i in order if i not in picks][: n - len(picks)]
+        faces = test.images[np.array(picks[:n])]
+    else:
+        rng = np.random.default_rng(0)
+        faces = np.stack([synthetic.draw_face(i % len(LABELS), rng) for i in range(n)])
+    frame, _ = compose_frame(list(faces[:3]), np.random.RandomState(0), size=(240, 320), side=(70, 100))
+    return np.stack([pre.resize(f) for f in faces]), frame
+
+
+def selftest_block(bundle_dir: Path, inputs: tuple[np.ndarray, np.ndarray]) -> dict[str, Any]:
+    """Write the self-test files into ``bundle_dir`` and compute, with the robot's own runtime on the bundle as
+    written so far, the scores and boxes they must give (``ferry_robot.selftest``)."""
+    import cv2
+
+    faces, frame = inputs
+    (bundle_dir / selftest.FACES_FILE).write_bytes(selftest.faces_to_png(faces))
+    ok, buf = cv2.imencode(".png", frame)
+    if not ok:
+        raise BundleError("cannot encode the self-test frame as PNG")
+    (bundle_dir / selftest.FRAME_FILE).write_bytes(buf.tobytes())
+    entry = {name: {"file": name, "sha256": sha256_file(bundle_dir / name),
+                    "size_bytes": (bundle_dir / name).stat().st_size}
+             for name in (selftest.FACES_FILE, selftest.FRAME_FILE)}
+    b = load_bundle(str(bundle_dir))  # the manifest without its self-test yet: the model's own check runs
+    return {"faces": {**entry[selftest.FACES_FILE], "n": int(len(faces))},
+            "frame": entry[selftest.FRAME_FILE], **selftest.record(b, faces, frame)}
+
+
 def check_loadable(bundle_dir: str) -> None:
     """Load ``bundle_dir`` as the robot does: the reader (files, sha256), the classifier checked against the
     manifest with a test call, and the detector the manifest names. Raises BundleError listing what fails."""
@@ -181,6 +225,10 @@ def write_bundle(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
             files += [YUNET_FILE, DETECTOR_LICENSE]
         manifest = manifest_for(art, measured, report, tmp / MODEL_FILE, name, tta=tta, detector=block)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        manifest["selftest"] = selftest_block(tmp, reference_inputs(report, Preprocess.from_dict(art.preprocessing)))
+        validate_manifest(manifest, "manifest for " + art.name)
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        files += [e["file"] for e in selftest.files(manifest["selftest"])]
         for f in files:
             with open(tmp / f, "rb") as fh:
                 os.fsync(fh.fileno())

@@ -180,6 +180,10 @@ def validate_manifest(m: Dict[str, Any], where: str = "manifest") -> None:
         problems += _tta_problems(m["tta"])
     if "runtime" in m:
         problems += runtime_problems(m["runtime"])
+    if "selftest" in m:
+        from ferry_robot import selftest
+
+        problems += selftest.shape_problems(m["selftest"])
     if problems:
         raise BundleError("{}: {}".format(where, "; ".join(problems)))
 
@@ -234,6 +238,10 @@ class Bundle(object):
             names.append(self.detector["file"])
             if "license_file" in self.detector:
                 names.append(self.detector["license_file"])
+        if "selftest" in self.manifest:
+            from ferry_robot import selftest
+
+            names += [e["file"] for e in selftest.files(self.manifest["selftest"])]
         return names + [MANIFEST]
 
     def __repr__(self) -> str:
@@ -257,7 +265,10 @@ def _check_file(root: str, entry: Dict[str, Any], what: str, verify: bool) -> Li
 
 
 def load_bundle(root: str, verify: bool = True) -> Bundle:
-    """Read ``root/manifest.json``, validate it and (``verify``) every named file's size and sha256."""
+    """Read ``root/manifest.json``, validate it and (``verify``) every named file's size and sha256, then make the
+    bundle prove itself: its self-test (``ferry_robot.selftest``: reference faces -> recorded scores, reference
+    frame -> recorded boxes) is recomputed; a bundle without one must at least load its model in onnxruntime and
+    pass the classifier's check against the manifest."""
     root = os.path.abspath(os.fspath(root))
     path = os.path.join(root, MANIFEST)
     if not os.path.isdir(root):
@@ -279,6 +290,31 @@ def load_bundle(root: str, verify: bool = True) -> Bundle:
         lic = m["detector"].get("license_file")
         if lic and not os.path.isfile(os.path.join(root, lic)):
             problems.append("detector licence file {} is missing".format(os.path.join(root, lic)))
+    if "selftest" in m:
+        from ferry_robot import selftest
+
+        for entry in selftest.files(m["selftest"]):
+            problems += _check_file(root, entry, "self-test", verify)
     if problems:
         raise BundleError("{}: {}".format(root, "; ".join(problems)))
-    return Bundle(root, m)
+    bundle = Bundle(root, m)
+    if verify:
+        problems = prove(bundle)
+        if problems:
+            raise BundleError("{}: {}".format(root, "; ".join(problems)))
+    return bundle
+
+
+def prove(bundle: Bundle) -> List[str]:
+    """What the bundle computes, checked: its self-test, else its model's load-time check."""
+    if "selftest" in bundle.manifest:
+        from ferry_robot import selftest
+
+        return selftest.run(bundle)
+    from ferry_robot.classifier import Classifier, ClassifierError
+
+    try:
+        Classifier.from_bundle(bundle, threads=1)
+    except ClassifierError as e:
+        return [str(e)]
+    return []

@@ -12,6 +12,8 @@ Python 3.8 compatible: no torch, no 3.9+ syntax at runtime.
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 from typing import Any, Dict, Sequence, Tuple
 
@@ -25,6 +27,10 @@ _INTERP = {
     "nearest": cv2.INTER_NEAREST,
 }
 _CHANNELS = {"gray": 1, "gray3": 3}
+
+
+def _real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 class ContractError(ValueError):
@@ -53,10 +59,14 @@ class Preprocess:
             v = getattr(self, key)
             if len(v) not in (1, c):
                 errors.append("{} must have 1 or {} values for color={!r}, got {!r}".format(key, c, self.color, v))
-        if any(s <= 0 for s in self.std):
-            errors.append("std must be > 0, got {!r}".format(self.std))
-        if not self.scale > 0:
-            errors.append("scale must be > 0, got {!r}".format(self.scale))
+        # finite and plausible: a NaN mean, an infinite std or a scale of 1e-300 gives every face one label
+        if not all(_real(v) and math.isfinite(v) and 1e-3 <= v <= 1e3 for v in self.std):
+            errors.append("std must be finite numbers in [1e-3, 1e3], got {!r}".format(self.std))
+        if not all(_real(v) and math.isfinite(v) and abs(v) <= 1e3 for v in self.mean):
+            errors.append("mean must be finite numbers in [-1e3, 1e3], got {!r}".format(self.mean))
+        if not (_real(self.scale) and math.isfinite(self.scale) and 1e-6 <= self.scale <= 1e3):
+            errors.append("scale must be a finite number in [1e-6, 1e3] (1/255 maps pixels to [0, 1]), got {!r}".format(
+                self.scale))
         if errors:
             raise ContractError("; ".join(errors))
         object.__setattr__(self, "size", (int(self.size[0]), int(self.size[1])))

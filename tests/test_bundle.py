@@ -192,7 +192,8 @@ def test_bundle_names_and_carries_its_detector(bundles):
     assert "Apache License" in (b / d["license_file"]).read_text()
     assert m["tta"] == {"mode": "none", "merge": "mean of the logits over the views"}
     rb = load_bundle(str(b))
-    assert rb.files == ["model.onnx", YUNET_FILE, d["license_file"], "manifest.json"]
+    assert rb.files == ["model.onnx", YUNET_FILE, d["license_file"], "selftest_faces.png", "selftest_frame.png",
+                        "manifest.json"]
     pipe = Pipeline.from_bundle(rb)
     assert pipe.detector.name == "yunet" and pipe.detector.path == str(b / YUNET_FILE)
 
@@ -234,3 +235,85 @@ def test_writer_refuses_a_manifest_the_model_does_not_match(bundles, tmp_path):
     with pytest.raises(BundleError, match="could not load this bundle.*7 scores per face, the manifest has 6 labels"):
         write_bundle(art, chosen, report, tmp_path / "mismatch")
     assert os.listdir(tmp_path) == []
+
+
+# ------------------------------------------------------------------------ the bundle proves itself (self-test)
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _edit(b: Path, fn) -> None:
+    m = json.loads((b / "manifest.json").read_text())
+    fn(m)
+    (b / "manifest.json").write_text(json.dumps(m))
+
+
+def _rehash(b: Path, m: dict, key_path: tuple) -> None:
+    """Update the manifest entry at ``key_path`` to the file's current sha256 and size (a tamperer who also edits
+    the manifest: form checks pass, only computing catches it)."""
+    from ferry.io import sha256_file
+
+    entry = m
+    for k in key_path:
+        entry = entry[k]
+    entry["sha256"] = sha256_file(b / entry["file"])
+    entry["size_bytes"] = (b / entry["file"]).stat().st_size
+
+
+@pytest.mark.slow
+def test_a_written_bundle_carries_a_self_test_that_passes(bundles):
+    from ferry_robot.bundle import load_bundle
+
+    m = json.loads((bundles["int8"] / "manifest.json").read_text())
+    st = m["selftest"]
+    assert st["faces"]["n"] == 8 and len(st["scores"]) == 8 and all(len(r) == 7 for r in st["scores"])
+    assert len({max(range(7), key=r.__getitem__) for r in st["scores"]}) >= 2  # the faces give different labels
+    assert isinstance(st["boxes"], list) and st["tolerance"] == 0.15
+    load_bundle(str(bundles["int8"]))  # recomputes both parts
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case, needle", [
+    ("mean_nan", "mean must be finite"),
+    ("std_inf", "std must be finite"),
+    ("scale_tiny", "scale must be a finite number"),
+    ("std_changed", "differ from the recorded ones"),
+    ("model_swapped", "differ from the recorded ones"),
+    ("model_not_onnx", "cannot load it as an ONNX model"),
+    ("detector_swapped", "self-test: the detector"),
+    ("scores_edited", "differ from the recorded ones"),
+    ("faces_swapped", "self-test sha256"),
+])
+def test_the_reader_refuses_a_bundle_whose_computation_differs(bundles, tmp_path, case, needle):
+    """Every case passes the form checks it could (sha256s updated); the self-test catches what it computes."""
+    from ferry_robot.bundle import BundleError, load_bundle
+
+    b = _copy(bundles["int8"], tmp_path / "b")
+    if case == "mean_nan":
+        _edit(b, lambda m: m["input"].__setitem__("mean", [float("nan")]))
+    elif case == "std_inf":
+        _edit(b, lambda m: m["input"].__setitem__("std", [float("inf")]))
+    elif case == "scale_tiny":
+        _edit(b, lambda m: m["input"].__setitem__("scale", 1e-300))
+    elif case == "std_changed":
+        _edit(b, lambda m: m["input"].__setitem__("std", [v * 3 for v in m["input"]["std"]]))
+    elif case == "model_swapped":
+        other = json.loads((bundles["best"] / "manifest.json").read_text())
+        assert other["model"]["sha256"] != json.loads((b / "manifest.json").read_text())["model"]["sha256"]
+        (b / "model.onnx").write_bytes((bundles["best"] / "model.onnx").read_bytes())
+        _edit(b, lambda m: _rehash(b, m, ("model",)))
+    elif case == "model_not_onnx":
+        (b / "model.onnx").write_bytes(b"not an onnx model" * 100)
+        _edit(b, lambda m: _rehash(b, m, ("model",)))
+    elif case == "detector_swapped":
+        (b / "face_detection_yunet_2023mar.onnx").write_bytes((b / "model.onnx").read_bytes())
+        _edit(b, lambda m: _rehash(b, m, ("detector",)))
+    elif case == "scores_edited":
+        _edit(b, lambda m: m["selftest"].__setitem__("scores", [list(reversed(r)) for r in m["selftest"]["scores"]]))
+    elif case == "faces_swapped":
+        (b / "selftest_faces.png").write_bytes((b / "selftest_frame.png").read_bytes())
+    with pytest.raises(BundleError, match=needle):
+        load_bundle(str(b))

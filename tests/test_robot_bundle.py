@@ -145,16 +145,19 @@ MISMATCHES = [
 @pytest.mark.parametrize("edit,fragment", MISMATCHES, ids=["labels", "kind", "size", "input-name", "output-name",
                                                            "channels"])
 def test_manifest_is_checked_against_the_model_at_load(tmp_path, edit, fragment) -> None:
-    b = load_bundle(make_bundle(tmp_path / "b", edit=edit))  # a valid manifest ...
-    with pytest.raises(ClassifierError) as e:  # ... that does not describe this model
+    root = make_bundle(tmp_path / "b", edit=edit)  # a valid manifest ...
+    with pytest.raises(BundleError) as e:  # ... that does not describe this model: the reader itself refuses it
+        load_bundle(root)
+    assert fragment in str(e.value) and os.path.join(str(root), "model.onnx") in str(e.value)
+    b = load_bundle(root, verify=False)  # form only: the classifier's own check says the same
+    with pytest.raises(ClassifierError) as e:
         Classifier.from_bundle(b)
-    assert fragment in str(e.value) and b.model_path in str(e.value)
+    assert fragment in str(e.value)
 
 
 def test_a_file_that_is_not_onnx_is_reported(tmp_path) -> None:
-    b = load_bundle(make_bundle(tmp_path / "b", model_bytes=b"not an onnx model" * 50))
-    with pytest.raises(ClassifierError, match="onnxruntime cannot load it as an ONNX model"):
-        Classifier.from_bundle(b)
+    with pytest.raises(BundleError, match="onnxruntime cannot load it as an ONNX model"):
+        load_bundle(make_bundle(tmp_path / "b", model_bytes=b"not an onnx model" * 50))
 
 
 def test_declared_kind_is_checked_by_a_test_call() -> None:

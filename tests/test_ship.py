@@ -22,6 +22,7 @@ import pytest
 
 from export import ship as shipmod
 from export.ship import ShipConfig, ShipError, ShipInputError, rollback, ship, status
+from ferry_robot import LABELS
 from ferry_robot.bundle import load_bundle
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,17 +31,26 @@ SSHD = Path("/usr/sbin/sshd")
 ROBOT_PY = shlex.join(["env", f"PYTHONPATH={REPO}", sys.executable])
 
 
+TINY_MODEL = REPO / "tests" / "fixtures" / "tiny_bundle" / "model.onnx"
+
+
 def make_bundle(root: Path, name: str, payload: bytes) -> Path:
-    """A minimal valid bundle (the reader checks the manifest and the model's size + sha256, not the ONNX graph)."""
+    """A minimal valid bundle: the tiny fixture's model (which the reader loads and test-calls), made distinct per
+    ``payload`` through the ONNX doc string."""
     import hashlib
 
+    import onnx
+
     root.mkdir(parents=True)
+    model = onnx.load(str(TINY_MODEL))
+    model.doc_string = hashlib.sha256(payload).hexdigest()
+    payload = model.SerializeToString()
     (root / "model.onnx").write_bytes(payload)
     m = {"format": "ferry.release/1", "name": name,
          "model": {"file": "model.onnx", "sha256": hashlib.sha256(payload).hexdigest(), "size_bytes": len(payload)},
          "input": {"name": "input", "shape": [-1, 1, 48, 48], "dtype": "float32", "layout": "NCHW", "color": "gray",
                    "size": [48, 48], "interpolation": "area", "scale": 1 / 255, "mean": [0.5], "std": [0.25]},
-         "output": {"name": "logits", "kind": "logits"}, "labels": ["a", "b"], "metrics": {"n": 1},
+         "output": {"name": "logits", "kind": "logits"}, "labels": list(LABELS), "metrics": {"n": 1},
          "profile": {"name": "t", "verdict": "pass"}, "lineage": []}
     (root / "manifest.json").write_text(json.dumps(m))
     return root
