@@ -88,6 +88,9 @@ def _split_of(name: str) -> int | None:
     return None
 
 
+MAX_IMAGE_BYTES = 16 << 20  # a 48x48 FER2013 face is ~1-2 KB; anything this large is not a face crop
+
+
 def scan_folder(root: Path, subdirs: tuple[str, ...] = ("train", "test")) -> list[tuple[str, int, int, Path]]:
     """(key, label, split, path) for every image under ``root/<subdir>/<class>/``, sorted by key."""
     root = Path(root)
@@ -105,6 +108,11 @@ def scan_folder(root: Path, subdirs: tuple[str, ...] = ("train", "test")) -> lis
             for f in sorted(cls_dir.iterdir()):
                 if f.suffix.lower() not in IMAGE_SUFFIXES:
                     continue
+                if not f.is_file():  # a FIFO, device or folder named *.jpg (a symlink to one too) would hang
+                    raise DataError(f"{f}: not a regular file; a data folder holds image files only — remove it")
+                if f.stat().st_size > MAX_IMAGE_BYTES:
+                    raise DataError(f"{f}: {f.stat().st_size} bytes, over the {MAX_IMAGE_BYTES >> 20} MiB an image "
+                                    f"may have; a face crop is a few KB — remove or re-encode it")
                 split = _split_of(f.name)
                 if split is None:  # a folder of faces without FER2013 prefixes: the folder decides
                     split = 0 if sub == "train" else 1

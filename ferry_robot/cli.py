@@ -124,9 +124,10 @@ def _same_file(a: str, b: str) -> bool:
 def check_args(args: argparse.Namespace) -> None:
     """Raise UsageError listing every bad argument (each with its fix) before anything is loaded."""
     problems = []
-    if args.threads < 1:
-        problems.append("--threads {}: give 1 or more ONNX Runtime threads (the Tiago++ budget is 2)".format(
-            args.threads))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if not 1 <= args.threads <= cores:
+        problems.append("--threads {}: give 1 to {} ONNX Runtime threads (the cores here; the Tiago++ budget is "
+                        "2)".format(args.threads, cores))
     if args.detect_every is not None and args.detect_every < 1:
         problems.append("--detect-every {}: give K >= 1 (1 = detect on every frame, 3 = every third frame with "
                         "tracking in between)".format(args.detect_every))
@@ -150,6 +151,9 @@ def check_args(args: argparse.Namespace) -> None:
             problems.append("{} {}: no such file; check the path".format(flag, path))
         elif os.path.isdir(path):
             problems.append("{} {}: is a folder; give one {} file inside it".format(
+                flag, path, "image" if flag == "--image" else "video"))
+        elif not os.path.isfile(path):  # a FIFO or a device: reading it would block or never end
+            problems.append("{} {}: not a regular file (a pipe or a device); give an {} file".format(
                 flag, path, "image" if flag == "--image" else "video"))
         elif not os.access(path, os.R_OK):
             problems.append("{} {}: not readable (permissions); fix them or copy the file".format(flag, path))

@@ -573,8 +573,9 @@ def main(argv: list[str] | None = None) -> int:
     from ferry.config import setup_logging
 
     setup_logging()
-    if args.threads < 1:
-        ap.error(f"--threads must be >= 1, got {args.threads}")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if not 1 <= args.threads <= cores:
+        ap.error(f"--threads must be in [1, {cores}] (the cores this process may use), got {args.threads}")
     modes = [m.strip() for m in args.tta.split(",") if m.strip()]
     bad = [m for m in modes if m not in tta_mod.MODES and m != "auto"]
     if bad or not modes:

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -122,3 +123,22 @@ def test_real_fer2013_counts(fer2013_data: data.FerData) -> None:
     assert d.split("PublicTest").class_counts() == {"angry": 467, "disgust": 56, "fear": 496, "happy": 895,
                                                     "sad": 653, "surprise": 415, "neutral": 607}
     assert d.skipped == 0
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero-link", "huge"])
+def test_special_or_huge_files_in_a_data_folder_are_refused_not_read(tmp_path, kind) -> None:
+    """A FIFO or a /dev/zero symlink named *.jpg used to block forever or read 2 GB; both are refused at once."""
+    from ferry import synthetic
+    from ferry.data import MAX_IMAGE_BYTES, DataError, load_folder
+
+    root = synthetic.generate(tmp_path / "emb", train_per_class=2, test_per_class=1)
+    bad = root / "train" / "happy" / "Training_99999.jpg"
+    if kind == "fifo":
+        os.mkfifo(bad)
+    elif kind == "dev-zero-link":
+        os.symlink("/dev/zero", bad)
+    else:
+        with open(bad, "wb") as f:
+            f.truncate(MAX_IMAGE_BYTES + 1)  # sparse: no disk used
+    with pytest.raises(DataError, match="not a regular file|over the"):
+        load_folder(root, progress=False)

@@ -174,6 +174,11 @@ def _video(path, size, n: int = 4) -> str:
     return str(path)
 
 
+def _fifo(path):
+    os.mkfifo(str(path))
+    return str(path)
+
+
 def _bundle(edit=None, **kw):
     return lambda t: make_bundle(t / "bundle", edit=edit, **kw)
 
@@ -223,7 +228,16 @@ BAD_INPUTS = [
      "a --video/--camera run writes a video"),
     ("detect-every-0", lambda t: ["--image", IMG(t), "--detect-every", "0"], 2, "--detect-every 0: give K >= 1"),
     ("max-frames-negative", lambda t: ["--image", IMG(t), "--max-frames", "-1"], 2, "--max-frames -1: give N >= 1"),
-    ("threads-0", lambda t: ["--image", IMG(t), "--threads", "0"], 2, "--threads 0: give 1 or more"),
+    ("threads-0", lambda t: ["--image", IMG(t), "--threads", "0"], 2, "--threads 0: give 1 to"),
+    ("threads-100000", lambda t: ["--image", IMG(t), "--threads", "100000"], 2, "--threads 100000: give 1 to"),
+    ("video-is-a-fifo", lambda t: ["--video", _fifo(t / "v.avi")], 2, "not a regular file (a pipe or a device)"),
+    ("image-is-a-fifo", lambda t: ["--image", _fifo(t / "i.png")], 2, "not a regular file (a pipe or a device)"),
+    ("model-mean-nan", lambda t: ["--model", _bundle(lambda m: m["input"].update(mean=[float("nan")]))(t),
+                                  "--image", IMG(t)], 2, "mean must be finite"),
+    ("model-std-inf", lambda t: ["--model", _bundle(lambda m: m["input"].update(std=[float("inf")]))(t),
+                                 "--image", IMG(t)], 2, "std must be finite"),
+    ("model-scale-tiny", lambda t: ["--model", _bundle(lambda m: m["input"].update(scale=1e-300))(t),
+                                    "--image", IMG(t)], 2, "scale must be a finite number"),
     ("margin-minus-5", lambda t: ["--image", IMG(t), "--margin", "-5"], 2, "--margin -5.0: give a fraction"),
     ("detect-width-negative", lambda t: ["--image", IMG(t), "--detect-width", "-3"], 2, "--detect-width -3"),
     ("align-with-haar", lambda t: ["--image", IMG(t), "--align", "--detector", "haar"], 2,
