@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import sys
 import tomllib
 import typing
@@ -94,6 +95,8 @@ def _coerce(t: Any, v: Any, where: str) -> Any:
     if t is float:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {v!r}")
+        if not math.isfinite(v):  # TOML has inf and nan; no stage setting means either (lr = inf crashed at step 1)
+            raise ConfigError(f"{where}: {v!r} is not a finite number")
         return float(v)
     if t is str:
         if not isinstance(v, str):

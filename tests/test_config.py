@@ -119,3 +119,16 @@ def test_recipe_stage_tables_are_typed() -> None:
     assert isinstance(r.prune, PruneConfig) and r.prune.ratio == 0.25 and r.prune.steps == 1
     assert isinstance(r.export, ExportConfig) and r.export.parity_n == 128
     assert isinstance(r.quantize, QuantizeConfig) and r.quantize.fallback_k == 1
+
+
+@pytest.mark.parametrize("key, value", [("loop.lr", "inf"), ("loop.weight_decay", "nan"), ("temperature", "-inf"),
+                                        ("aug.rotation", "nan")])
+def test_non_finite_numbers_in_a_config_are_refused(tmp_path, key, value) -> None:
+    """TOML spells inf and nan; they passed validation and crashed at training step 1."""
+    from optimize.distill import DistillConfig
+
+    table, _, leaf = key.rpartition(".")
+    text = (f"[{table}]\n" if table else "") + f"{leaf} = {value}\n"
+    (tmp_path / "c.toml").write_text(text)
+    with pytest.raises(cfgio.ConfigError, match="not a finite number"):
+        cfgio.config_from_args(DistillConfig, str(tmp_path / "c.toml"), [])
