@@ -55,10 +55,10 @@ def regular_file(path: Path, what: str, max_bytes: int) -> str | None:
     if not path.exists():
         return f"{what} {path} is missing"
     if not path.is_file():
-        return f"{what} {path} is not a regular file"
+        return f"{what} ({path}) is not a regular file"
     size = path.stat().st_size
     if size > max_bytes:
-        return f"{what} {path} is {size} bytes (limit {max_bytes})"
+        return f"{what} ({path}) is {size} bytes (limit {max_bytes})"
     return None
 
 
@@ -108,9 +108,9 @@ def read(path: str | Path) -> EnsembleCard:
     for r, sha in zip(rel, shas):
         p = (path.parent / r).resolve()
         paths.append(p)
-        why = regular_file(p, "member", MAX_MEMBER_BYTES)
+        why = regular_file(p, f"member {r}", MAX_MEMBER_BYTES)
         if why:
-            problems.append(why)
+            problems.append(why.replace(f" {p} is missing", f" is missing (looked for {p})"))
         elif (got := sha256_file(p)) != sha:
             problems.append(f"member {r} has changed (sha256 {got[:12]}… ≠ the card's {sha[:12]}…)")
     if problems:

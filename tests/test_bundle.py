@@ -232,7 +232,7 @@ def test_writer_refuses_a_manifest_the_model_does_not_match(bundles, tmp_path):
 
     art, chosen, report = _chosen(bundles)
     chosen = dict(chosen, labels=list(chosen["labels"])[:6])
-    with pytest.raises(BundleError, match="could not load this bundle.*7 scores per face, the manifest has 6 labels"):
+    with pytest.raises(BundleError, match="7 scores per face, the manifest has 6 labels"):
         write_bundle(art, chosen, report, tmp_path / "mismatch")
     assert os.listdir(tmp_path) == []
 

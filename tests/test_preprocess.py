@@ -57,7 +57,7 @@ def test_manifest_block_round_trips() -> None:
 
 
 @pytest.mark.parametrize("kw,match", [({"color": "rgb"}, "color must be"), ({"interpolation": "lanczos9"},
-                                      "interpolation"), ({"std": (0.0,)}, "std must be > 0"),
+                                      "interpolation"), ({"std": (0.0,)}, "std must be finite numbers"),
                                      ({"color": "gray3", "mean": (0.1, 0.2)}, "mean must have 1 or 3")])
 def test_bad_contract(kw: dict, match: str) -> None:
     with pytest.raises(ContractError, match=match):

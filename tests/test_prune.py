@@ -132,14 +132,14 @@ def test_load_model_reads_unpruned_checkpoints(tmp_path):
 
 def test_recovery_cache_is_the_distill_stages_with_its_tta(tmp_path, data, src):
     """Pruning recovery opens the very cache a flip-TTA distill run built (same key), not a plain-logit one."""
-    from optimize.kd import LogitCache
+    from optimize.kd import LogitCache, TeacherSignal
 
     cfg = _cfg(cache_dir=str(tmp_path / "logits"), teacher_tta="flip", cache_epochs=2)
-    built = LogitCache.build([src], data.train_x, data.content_hash, cfg.aug, cfg.loop.seed, 2,
-                             tmp_path / "logits", tta="flip")
+    built = LogitCache.build(TeacherSignal.of([src], "flip"), data.train_x, cfg.aug, cfg.loop.seed, 2,
+                             tmp_path / "logits")
     got = P._logit_cache(src, data, cfg)
-    assert got.root == built.root and got.meta["teacher_tta"] == "flip"
+    assert got.roots == built.roots and got.members[0].meta["tta"] == "flip"
     plain = P._logit_cache(src, data, _cfg(cache_dir=str(tmp_path / "logits"), cache_epochs=2))
-    assert plain.root != built.root and "teacher_tta" not in plain.meta
+    assert plain.roots != built.roots and plain.members[0].meta["tta"] == "none"
     with pytest.raises(ValueError, match="teacher_tta"):
-        _cfg(teacher_tta="tencrop")
+        _cfg(teacher_tta="fivecrop")

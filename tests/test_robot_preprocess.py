@@ -85,9 +85,11 @@ def test_output_kind_probabilities_is_not_softmaxed(bundle, tmp_path) -> None:
     m = json.loads((d / "manifest.json").read_text())
     m["output"]["kind"] = "probabilities"
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(ClassifierError, match="probabilities"):  # the load-time test call sees logits
-        Classifier.from_bundle(load_bundle(str(d)))
-    probs_clf = Classifier.from_bundle(load_bundle(str(d)), check=False)  # unchecked: outputs passed through as-is
+    with pytest.raises(BundleError, match="probabilities"):  # the reader's load-time test call sees logits
+        load_bundle(str(d))
+    with pytest.raises(ClassifierError, match="probabilities"):  # and so does the classifier's own check
+        Classifier.from_bundle(load_bundle(str(d), verify=False))
+    probs_clf = Classifier.from_bundle(load_bundle(str(d), verify=False), check=False)  # outputs passed as-is
     np.testing.assert_allclose(probs_clf(np.zeros((2, 1, 48, 48), np.float32)), raw, rtol=1e-6)
 
 

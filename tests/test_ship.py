@@ -43,7 +43,7 @@ def make_bundle(root: Path, name: str, payload: bytes) -> Path:
 
     root.mkdir(parents=True)
     model = onnx.load(str(TINY_MODEL))
-    model.doc_string = hashlib.sha256(payload).hexdigest()
+    model.doc_string = payload.hex()  # keeps the payload's size (the kill-mid-transfer test needs a large file)
     payload = model.SerializeToString()
     (root / "model.onnx").write_bytes(payload)
     m = {"format": "ferry.release/1", "name": name,
