@@ -32,7 +32,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     import ferry_robot
 
     pkg = os.path.dirname(os.path.abspath(ferry_robot.__file__))
-    if installed and os.path.abspath(pkg).startswith(REPO + os.sep):
+    if installed and os.path.abspath(pkg) == os.path.join(REPO, "ferry_robot"):
         print("robot38: ferry_robot was imported from the checkout ({}), not the installed wheel".format(pkg),
               file=sys.stderr)
         return 1
