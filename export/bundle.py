@@ -186,8 +186,8 @@ def check_loadable(bundle_dir: str) -> None:
 
 
 def write_bundle(art: Artifact, measured: dict[str, Any], report: dict[str, Any], out_dir: str | Path,
-                 name: str | None = None, tta: str = "none", detector: DetectConfig | None = DetectConfig()
-                 ) -> Path:
+                 name: str | None = None, tta: str = "none", detector: DetectConfig | None = DetectConfig(),
+                 crop: dict[str, Any] | None = None) -> Path:
     """Write ``out_dir/{model.onnx, <detector>.onnx, <detector>.LICENSE, manifest.json}`` atomically; returns
     ``out_dir``. ``tta``: the robot's test-time augmentation; ``detector``: the YuNet settings the manifest records
     (None: no detector in the bundle — the robot then uses its vendored copy with default settings)."""
@@ -224,6 +224,8 @@ def write_bundle(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
                 raise BundleError(f"{src}: copy does not match its sha256 (file changing underneath?)")
             files += [YUNET_FILE, DETECTOR_LICENSE]
         manifest = manifest_for(art, measured, report, tmp / MODEL_FILE, name, tta=tta, detector=block)
+        if crop:  # the crop policy on detector boxes the robot applies (chosen on Training faces)
+            manifest["crop"] = dict(crop)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
         manifest["selftest"] = selftest_block(tmp, reference_inputs(report, Preprocess.from_dict(art.preprocessing)))
         validate_manifest(manifest, "manifest for " + art.name)

@@ -52,7 +52,8 @@ def choose(report: dict[str, Any], which: str | None = None) -> dict[str, Any]:
     return chosen
 
 
-def release(report_path: Path, out_dir: Path | None, name: str | None = None, which: str | None = None) -> Path:
+def release(report_path: Path, out_dir: Path | None, name: str | None = None, which: str | None = None,
+            crop: dict[str, Any] | None = None) -> Path:
     """Bundle the chosen artifact into ``out_dir`` (None: ``models/release/<name or the artifact's name>``)."""
     from export.bundle import write_bundle
 
@@ -63,7 +64,7 @@ def release(report_path: Path, out_dir: Path | None, name: str | None = None, wh
     chosen = choose(report, which)
     out_dir = out_dir or RELEASES / (name or chosen["name"])
     art = Artifact.load(chosen["path"])  # verifies the file still has the measured sha256
-    out = write_bundle(art, chosen, report, out_dir, name, tta=chosen.get("tta", "none"))
+    out = write_bundle(art, chosen, report, out_dir, name, tta=chosen.get("tta", "none"), crop=crop)
     a = chosen["accuracy"]
     log.info("release: %s (%s, %s) -> %s: accuracy %.4f [98%% CI %.4f, %.4f] n=%d, %.3f MB, face p95 %.2f ms",
              chosen["name"], chosen["stage"], chosen["sha256"][:12], out, a["accuracy"], a["ci98_low"], a["ci98_high"],
@@ -96,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", help="bundle name (default: the artifact's name)")
     ap.add_argument("--artifact", help="release this passing artifact (name or sha256 prefix) instead of the best")
     ap.add_argument("--current", action="store_true", help="point <out's folder>/current at the new bundle")
+    ap.add_argument("--crop-margin", type=float, help="the robot's crop margin per side on detector boxes (chosen "
+                    "on Training faces: benchmarks/bench_robot.py --crop-policy); recorded in the manifest")
+    ap.add_argument("--crop-shift", type=float, default=0.0, help="with --crop-margin: the crop centre's shift down")
     args = ap.parse_args(argv)
     setup_logging()
     report = Path(args.report)
@@ -103,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
         log.error("release: %s does not exist; run `nox -s profile` first", report)
         return 2
     try:
-        out = release(report, Path(args.out) if args.out else None, args.name, args.artifact)
+        crop = None
+        if args.crop_margin is not None:
+            crop = {"margin": args.crop_margin, "shift_y": args.crop_shift,
+                    "chosen_on": "Training faces pasted into 640x480 frames, YuNet boxes (bench_robot.py --crop-policy)"}
+        out = release(report, Path(args.out) if args.out else None, args.name, args.artifact, crop)
         if args.current:
             point_current(out)
     except ReleaseError as e:

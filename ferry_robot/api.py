@@ -21,7 +21,6 @@ import cv2
 import numpy as np
 
 from ferry_robot.bundle import load_bundle
-from ferry_robot.crop import CropPolicy
 from ferry_robot.pipeline import Pipeline, detect_config
 
 Image = Union[np.ndarray, str]
@@ -49,7 +48,8 @@ class EmotionRecognizer(object):
         self.labels = tuple(self.pipeline.labels)
 
     def _pipeline(self, smooth: bool) -> Pipeline:
-        return Pipeline.from_bundle(self.bundle, threads=self._threads, detect=self._detect, crop=CropPolicy(),
+        return Pipeline.from_bundle(self.bundle, threads=self._threads, detect=self._detect,
+                                    crop=self.bundle.crop_policy(),
                                     smooth=smooth, tta=self._tta)
 
     @staticmethod

@@ -184,8 +184,29 @@ def validate_manifest(m: Dict[str, Any], where: str = "manifest") -> None:
         from ferry_robot import selftest
 
         problems += selftest.shape_problems(m["selftest"])
+    if "crop" in m:
+        problems += _crop_problems(m["crop"])
     if problems:
         raise BundleError("{}: {}".format(where, "; ".join(problems)))
+
+
+CROP_KEYS = {"margin", "shift_y", "chosen_on"}
+
+
+def _crop_problems(c: Any) -> List[str]:
+    """A manifest's ``crop`` block: the crop policy the bundle was measured with on detector boxes."""
+    from ferry_robot.crop import CropPolicy
+
+    if not isinstance(c, dict):
+        return ["crop must be an object, got {}".format(type(c).__name__)]
+    unknown = sorted(set(c) - CROP_KEYS)
+    if unknown:
+        return ["crop has unknown keys {}; allowed: {}".format(unknown, sorted(CROP_KEYS))]
+    try:
+        CropPolicy(margin=float(c.get("margin", 0.0)), shift_y=float(c.get("shift_y", 0.0)))
+    except (TypeError, ValueError) as e:
+        return ["crop: {}".format(e)]
+    return []
 
 
 def _version(v: str) -> Tuple[int, ...]:
@@ -229,6 +250,16 @@ class Bundle(object):
         self.detector_path = (os.path.join(root, self.detector["file"]) if self.detector is not None
                               else None)  # type: Optional[str]
         self.tta = manifest["tta"]["mode"] if "tta" in manifest else "none"  # type: str
+        crop = manifest.get("crop") or {}
+        self.crop_margin = float(crop.get("margin", 0.0))  # the crop policy it was measured with (0, 0: the box)
+        self.crop_shift_y = float(crop.get("shift_y", 0.0))
+
+    def crop_policy(self, align: bool = False, margin: Optional[float] = None) -> Any:
+        """The bundle's crop policy (``margin`` overrides its margin; ``align`` as asked)."""
+        from ferry_robot.crop import CropPolicy
+
+        return CropPolicy(margin=self.crop_margin if margin is None else margin, shift_y=self.crop_shift_y,
+                          align=align)
 
     @property
     def files(self) -> List[str]:

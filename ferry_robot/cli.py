@@ -106,7 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default 2)")
     p.add_argument("--detect-every", type=int, default=None, metavar="K",
                    help="run the detector every K frames, tracking in between (default 1 for files, 3 live)")
-    p.add_argument("--margin", type=float, default=None, help="crop margin per side, fraction of the face box")
+    p.add_argument("--margin", type=float, default=None, help="crop margin per side, fraction of the face box "
+                   "(default: the bundle's crop policy)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
     p.add_argument("--no-smooth", action="store_true", help="disable temporal smoothing of the scores")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging (and tracebacks)")
@@ -266,7 +267,6 @@ def _load(args: argparse.Namespace) -> Tuple[Any, Any]:
     """(bundle, pipeline), every load error as a UsageError naming the file and the fix."""
     from ferry_robot.bundle import BundleError, load_bundle
     from ferry_robot.classifier import ClassifierError
-    from ferry_robot.crop import CropPolicy
     from ferry_robot.detect import DetectorError
     from ferry_robot.pipeline import Pipeline, detect_config
 
@@ -285,7 +285,7 @@ def _load(args: argparse.Namespace) -> Tuple[Any, Any]:
         overrides["detect_width"] = args.detect_width
     try:
         det_cfg = detect_config(bundle, args.detector, **overrides)
-        crop = CropPolicy(margin=0.0 if args.margin is None else args.margin, align=args.align)
+        crop = bundle.crop_policy(align=args.align, margin=args.margin)  # the bundle's, --margin overriding
         pipe = Pipeline.from_bundle(bundle, threads=args.threads, detect=det_cfg, crop=crop,
                                     smooth=not args.no_smooth and args.image is None, tta=args.tta)
     except ClassifierError as e:

@@ -120,9 +120,11 @@ class Pipeline:
                     crop: Optional[CropPolicy] = None, track: Optional[TrackConfig] = None,
                     smooth: bool = True, clock: Callable[[], float] = time.perf_counter,
                     tta: Optional[str] = None) -> "Pipeline":
-        """``detect`` None: :func:`detect_config` (the bundle's YuNet); ``tta`` None: the bundle's TTA."""
+        """``detect`` None: :func:`detect_config` (the bundle's YuNet); ``crop`` None: the bundle's crop policy
+        (its manifest's ``crop`` block, else the detector's box); ``tta`` None: the bundle's TTA."""
         clf = Classifier.from_bundle(bundle, threads=threads, tta=tta)
-        return cls(clf, bundle.preprocess, make_detector(detect or detect_config(bundle)), crop or CropPolicy(),
+        crop = crop or (bundle.crop_policy() if hasattr(bundle, "crop_policy") else CropPolicy())
+        return cls(clf, bundle.preprocess, make_detector(detect or detect_config(bundle)), crop,
                    Tracker(track) if smooth else None, clock=clock)
 
     def warmup(self, shape: Tuple[int, ...] = (480, 640, 3)) -> None:

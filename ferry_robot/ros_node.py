@@ -491,7 +491,6 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     from ferry_robot.bundle import BundleError, load_bundle
     from ferry_robot.cli import UsageError, default_bundle
-    from ferry_robot.crop import CropPolicy
     from ferry_robot.pipeline import Pipeline, detect_config
 
     try:
@@ -502,7 +501,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         overrides = {"every": cfg.detect_every}  # type: Dict[str, Any]
         if cfg.detect_width >= 0:
             overrides["detect_width"] = cfg.detect_width
-        pipeline = Pipeline.from_bundle(bundle, threads=cfg.threads, crop=CropPolicy(align=cfg.align),
+        pipeline = Pipeline.from_bundle(bundle, threads=cfg.threads, crop=bundle.crop_policy(align=cfg.align),
                                         detect=detect_config(bundle, cfg.detector, **overrides))
     except (ValueError, BundleError, UsageError) as e:  # ClassifierError, DetectorError are ValueErrors too
         rospy.logfatal("ferry: {}".format(e))

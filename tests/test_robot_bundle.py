@@ -219,3 +219,21 @@ def test_pipeline_applies_the_bundle_tta(tmp_path) -> None:
     np.testing.assert_allclose(pipe.classify_crops(crops), Classifier.from_bundle(b).classify(resized), rtol=1e-6)
     with pytest.raises(ClassifierError, match="tta must be one of"):
         Classifier.from_bundle(b, tta="mirror")
+
+
+def test_the_bundles_crop_policy_is_the_pipelines_and_is_validated(tmp_path) -> None:
+    """A manifest's ``crop`` block (the policy chosen on Training faces) is what every pipeline built from the
+    bundle crops with; the CLI's --margin overrides its margin; bad values are refused at load."""
+    from ferry_robot import cli
+    from ferry_robot.pipeline import Pipeline
+
+    root = make_bundle(tmp_path / "b", edit=lambda m: m.update(crop={"margin": -0.05, "shift_y": 0.05}))
+    b = load_bundle(root)
+    pipe = Pipeline.from_bundle(b)
+    assert (pipe.crop.margin, pipe.crop.shift_y) == (-0.05, 0.05)
+    assert Pipeline.from_bundle(load_bundle(TINY_BUNDLE)).crop.margin == 0.0  # no block: the detector's box
+    args = cli.build_parser().parse_args(["--model", root, "--image", "x.png", "--margin", "0.1"])
+    assert cli._load(args)[1].crop.margin == 0.1 and cli._load(args)[1].crop.shift_y == 0.05
+    for bad, needle in (({"margin": 5}, "margin must be in"), ({"shift": 0.1}, "unknown keys")):
+        with pytest.raises(BundleError, match=needle):
+            load_bundle(make_bundle(tmp_path / str(len(needle)), edit=lambda m, bad=bad: m.update(crop=bad)))
