@@ -23,7 +23,7 @@ Python 3.8 compatible; numpy + opencv + onnxruntime.
 from __future__ import annotations
 
 import os
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -123,15 +123,6 @@ def record(bundle: Any, faces: np.ndarray, frame: Optional[np.ndarray]) -> Dict[
     return out
 
 
-def _iou(a: Sequence[float], b: Sequence[float]) -> float:
-    ax, ay, aw, ah = a
-    bx, by, bw, bh = b
-    iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
-    ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
-    inter = iw * ih
-    return inter / float(aw * ah + bw * bh - inter) if inter > 0 else 0.0
-
-
 def run(bundle: Any) -> List[str]:
     """Problems found by recomputing the bundle's self-test (empty: it proves itself)."""
     block = bundle.manifest["selftest"]
@@ -160,7 +151,7 @@ def run(bundle: Any) -> List[str]:
                         "preprocessing or TTA is not the one this bundle was measured with".format(n, diff, tol,
                                                                                                    changes))
     if block.get("frame"):
-        from ferry_robot.detect import yunet_support
+        from ferry_robot.detect import iou, yunet_support
 
         if bundle.detector is not None and yunet_support() is None:
             frame = cv2.imread(os.path.join(root, block["frame"]["file"]), cv2.IMREAD_COLOR)
@@ -173,7 +164,7 @@ def run(bundle: Any) -> List[str]:
                     str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__)]
             ref = block["boxes"]
             thr = float(block.get("min_iou", MIN_IOU))
-            matched = sum(1 for r in ref if any(_iou(r, b) >= thr for b in boxes))
+            matched = sum(1 for r in ref if any(iou(r, b) >= thr for b in boxes))
             if len(boxes) != len(ref) or matched != len(ref):
                 problems.append("self-test: the detector finds {} faces on the reference frame, {} of the {} "
                                 "recorded boxes at IoU >= {:.2f} — the detector file or its settings are not the "
