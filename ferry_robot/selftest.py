@@ -54,10 +54,17 @@ def png_to_faces(path: str, n: int, size: Tuple[int, int]) -> np.ndarray:
     return np.stack([img[:, i * w:(i + 1) * w] for i in range(n)])
 
 
-def shape_problems(block: Any) -> List[str]:
-    """Form checks of a manifest's ``selftest`` block (the computing check is :func:`run`)."""
+def _entry_problem(entry: Any, name: str, keys: Tuple[str, ...]) -> Optional[str]:
+    """A file entry of the block: an object naming ``keys``, its file a bare name inside the bundle."""
     from ferry_robot.bundle import bare_name_problem
 
+    if not isinstance(entry, dict) or not all(k in entry for k in keys):
+        return "selftest.{} must name {}".format(name, ", ".join(keys))
+    return bare_name_problem(entry["file"], "selftest.{}.file".format(name))
+
+
+def shape_problems(block: Any) -> List[str]:
+    """Form checks of a manifest's ``selftest`` block (the computing check is :func:`run`)."""
     if not isinstance(block, dict):
         return ["selftest must be an object, got {}".format(type(block).__name__)]
     problems = []
@@ -65,12 +72,10 @@ def shape_problems(block: Any) -> List[str]:
     if unknown:
         problems.append("selftest has unknown keys {}; allowed: {}".format(unknown, sorted(_KEYS)))
     faces = block.get("faces")
-    if not isinstance(faces, dict) or not all(k in faces for k in ("file", "sha256", "size_bytes", "n")):
-        problems.append("selftest.faces must name file, sha256, size_bytes and n")
+    bad = _entry_problem(faces, "faces", ("file", "sha256", "size_bytes", "n"))
+    if bad:
+        problems.append(bad)
     else:
-        p = bare_name_problem(faces["file"], "selftest.faces.file")
-        if p:
-            problems.append(p)
         scores = block.get("scores")
         if not (isinstance(scores, list) and len(scores) == faces["n"] and
                 all(isinstance(r, list) and all(isinstance(v, (int, float)) for v in r) for r in scores)):
@@ -81,12 +86,9 @@ def shape_problems(block: Any) -> List[str]:
             problems.append("selftest.{} must be in ({}, {}], got {!r}".format(k, lo, hi, v))
     frame = block.get("frame")
     if frame is not None:
-        if not isinstance(frame, dict) or not all(k in frame for k in ("file", "sha256", "size_bytes")):
-            problems.append("selftest.frame must name file, sha256 and size_bytes")
-        else:
-            p = bare_name_problem(frame["file"], "selftest.frame.file")
-            if p:
-                problems.append(p)
+        bad = _entry_problem(frame, "frame", ("file", "sha256", "size_bytes"))
+        if bad:
+            problems.append(bad)
         boxes = block.get("boxes")
         if not (isinstance(boxes, list) and all(isinstance(b, list) and len(b) == 4 for b in boxes)):
             problems.append("selftest.boxes must be a list of [x, y, w, h]")

@@ -229,20 +229,24 @@ _DDP = textwrap.dedent("""
 """)
 
 
-@pytest.mark.slow
-def test_ddp_with_two_processes(tmp_path: Path) -> None:
-    import json
+def _torchrun2(tmp_path: Path, code: str, *args: str) -> subprocess.CompletedProcess:
+    """Run ``code`` as a script under ``torchrun --nproc_per_node 2`` on a free loopback port."""
     import socket
 
-    script = tmp_path / "ddp.py"
-    script.write_text(_DDP)
+    script = tmp_path / "torchrun_script.py"
+    script.write_text(code)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                          "--master_addr", "127.0.0.1", "--master_port", str(port), str(script),
-                          str(tmp_path / "w")], env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                           "--master_addr", "127.0.0.1", "--master_port", str(port), str(script), *args],
+                          env=env, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_ddp_with_two_processes(tmp_path: Path) -> None:
+    out = _torchrun2(tmp_path, _DDP, str(tmp_path / "w"))
     assert out.returncode == 0, out.stderr[-3000:]
     rows = [json.loads(f.read_text()) for f in sorted((tmp_path / "w").glob("result_*.json"))]
     assert sorted(r["rank"] for r in rows) == [0, 1]
@@ -267,18 +271,8 @@ _SHARDED = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_cache_sharded_over_two_processes_equals_the_single_process_cache(tmp_path: Path) -> None:
-    import socket
-
     t = _teacher(tmp_path)
-    script = tmp_path / "shard.py"
-    script.write_text(_SHARDED)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                          "--master_addr", "127.0.0.1", "--master_port", str(port), str(script), str(t.path),
-                          str(tmp_path / "sharded")], env=env, capture_output=True, text=True, timeout=300)
+    out = _torchrun2(tmp_path, _SHARDED, str(t.path), str(tmp_path / "sharded"))
     assert out.returncode == 0, out.stderr[-3000:]
     single = _cache([t], np.random.default_rng(0).integers(0, 256, (37, 48, 48), dtype=np.uint8),
                     tmp_path / "single", epochs=2, tta="flip")
