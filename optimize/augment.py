@@ -9,7 +9,11 @@ The paper's recipe: rotation, shift, zoom, horizontal flip, brightness/contrast,
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import json
 import math
+import os
 from dataclasses import asdict, dataclass
 
 import torch
@@ -31,6 +35,14 @@ class AugConfig:
     erase_p: float = 0.25  # probability of random erasing
     erase_area: tuple[float, float] = (0.02, 0.12)  # erased fraction of the area
     enabled: bool = True
+    # The robot's framing (issue 19): with probability framing_p a face's scale and shift are one YuNet box-to-crop
+    # sample from ``framing`` (a JSON written by benchmarks/bench_framing.py: ``samples_k_dx_dy``) as SCALE = 1/k,
+    # TX = -dx, TY = -dy, jittered by ±framing_jitter; otherwise they are uniform as above. framing_sha256 pins the
+    # file's content (filled in when empty, refused when it differs), so a cache keyed on this config changes with it.
+    framing: str = ""
+    framing_p: float = 0.0
+    framing_jitter: float = 0.02
+    framing_sha256: str = ""
 
     def __post_init__(self) -> None:
         errs = []
@@ -44,12 +56,61 @@ class AugConfig:
             errs.append(f"erase_area must satisfy 0 < lo <= hi < 1, got {self.erase_area}")
         if self.zoom >= 1:
             errs.append(f"zoom must be < 1, got {self.zoom}")
+        if not (math.isfinite(self.framing_p) and 0 <= self.framing_p <= 1):
+            errs.append(f"framing_p must be in [0, 1], got {self.framing_p}")
+        if not (math.isfinite(self.framing_jitter) and 0 <= self.framing_jitter <= 0.2):
+            errs.append(f"framing_jitter must be in [0, 0.2], got {self.framing_jitter}")
+        if self.framing_p > 0 and not self.framing:
+            errs.append("framing_p > 0 needs framing = a JSON from benchmarks/bench_framing.py")
         if errs:
             raise ValueError("AugConfig: " + "; ".join(errs))
         object.__setattr__(self, "erase_area", tuple(float(v) for v in self.erase_area))
+        if self.framing:
+            digest = framing_samples(self.framing)[1]
+            if self.framing_sha256 and self.framing_sha256 != digest:
+                raise ValueError(f"AugConfig: {self.framing} has sha256 {digest[:12]}…, the config pins "
+                                 f"{self.framing_sha256[:12]}… (another framing measurement; drop framing_sha256 "
+                                 "to take this one)")
+            object.__setattr__(self, "framing_sha256", digest)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not self.framing:  # records and cache keys from before the framing fields stay as they were
+            for k in ("framing", "framing_p", "framing_jitter", "framing_sha256"):
+                d.pop(k)
+        return d
+
+
+@functools.lru_cache(maxsize=8)
+def _read_framing(path: str, mtime_ns: int, size: int) -> tuple[torch.Tensor, str]:
+    if size > 16 << 20:
+        raise ValueError(f"AugConfig: framing file {path} is {size} bytes; a framing measurement is far smaller")
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        rows = json.loads(raw)["samples_k_dx_dy"]
+        a = torch.tensor(rows, dtype=torch.float64)
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"AugConfig: framing file {path} has no usable samples_k_dx_dy ({e}); write it with "
+                         "benchmarks/bench_framing.py") from None
+    if a.ndim != 2 or a.shape[1] != 3 or len(a) < 20:
+        raise ValueError(f"AugConfig: framing file {path}: samples_k_dx_dy must be >= 20 rows of [k, dx, dy], "
+                         f"got shape {tuple(a.shape)}")
+    k, dx, dy = a[:, 0], a[:, 1], a[:, 2]
+    if not (torch.isfinite(a).all() and (k > 0.3).all() and (k < 3).all() and (dx.abs() < 0.5).all()
+            and (dy.abs() < 0.5).all()):
+        raise ValueError(f"AugConfig: framing file {path}: samples must be finite with 0.3 < k < 3 and "
+                         "|dx|, |dy| < 0.5")
+    return torch.stack([1.0 / k, -dx, -dy], 1).float(), hashlib.sha256(raw).hexdigest()
+
+
+def framing_samples(path: str) -> tuple[torch.Tensor, str]:
+    """(n, 3) rows of (SCALE, TX, TY) equivalent to the robot's measured framing, and the file's sha256."""
+    if not os.path.isfile(path):
+        raise ValueError(f"AugConfig: framing file {path!r} is not a regular file; write it with "
+                         "benchmarks/bench_framing.py --out PATH")
+    st = os.stat(path)
+    return _read_framing(os.path.abspath(path), st.st_mtime_ns, st.st_size)
 
 
 def epoch_generator(seed: int, epoch: int) -> torch.Generator:
@@ -81,6 +142,13 @@ def sample_params(n: int, cfg: AugConfig, gen: torch.Generator) -> torch.Tensor:
     p[:, EX] = u[:, EX] * (1 - p[:, EW])
     p[:, EY] = u[:, EY] * (1 - p[:, EH])
     p[:, EFILL] = torch.rand(n, generator=gen) * 255.0
+    if cfg.framing_p > 0:  # drawn after every other column, so the rest of the stream is unchanged
+        samples = framing_samples(cfg.framing)[0]
+        use = torch.rand(n, generator=gen) < cfg.framing_p
+        pick = samples[torch.randint(len(samples), (n,), generator=gen)]
+        pick = pick + (torch.rand(n, 3, generator=gen) * 2 - 1) * cfg.framing_jitter
+        for j, col in enumerate((SCALE, TX, TY)):
+            p[:, col] = torch.where(use, pick[:, j], p[:, col])
     return p
 
 
