@@ -17,6 +17,8 @@ import typing
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence, TypeVar
 
+from ferry.io import Busy
+
 T = TypeVar("T")
 log = logging.getLogger(__name__)
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -206,6 +208,8 @@ def stage_main(config_class: type, function: Callable[..., Any], argv: Sequence[
         cfg = config_from_args(config_class, args.config, args.set)
         loaded = {i.dest: load(getattr(args, i.dest)) for i in inputs  # type: ignore[misc]
                   if getattr(args, i.dest) is not None}
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            raise ConfigError(f"--out {args.out} is a file; give a folder (or a path that does not exist)")
     except (ConfigError, ValueError, OSError) as e:
         log.error("%s: %s", prog, e)
         return 2
@@ -213,7 +217,7 @@ def stage_main(config_class: type, function: Callable[..., Any], argv: Sequence[
     optional = {i.dest: loaded.get(i.dest) for i in inputs if not i.required}
     try:
         result = function(*positional, cfg, Path(args.out), **optional)
-    except errors as e:
+    except (Busy,) + tuple(errors) as e:
         log.error("%s: %s", prog, e)
         return 1
     if result is not None and summary is not None:

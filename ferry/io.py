@@ -51,3 +51,34 @@ def write_bytes_atomic(dest: str | os.PathLike, data: bytes) -> None:
 
 def write_json_atomic(dest: str | os.PathLike, obj: Any) -> None:
     write_bytes_atomic(dest, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+
+
+class Busy(RuntimeError):
+    """Another live process holds the lock on an output folder (two runs into one folder would mix their files)."""
+
+
+@contextmanager
+def folder_lock(folder: str | os.PathLike, what: str = "run") -> Iterator[Path]:
+    """Hold an exclusive lock on ``folder`` (the file ``folder/.lock``) for the block, or raise :class:`Busy` at
+    once when another process holds it. The kernel releases the lock when its holder dies, so a crashed run never
+    leaves a stale lock behind; the file records the holder's pid for the message."""
+    import fcntl
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise Busy(f"{folder} is a file, not a folder; choose another output folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / ".lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            raise Busy(f"{folder}: another {what} (pid {holder}) is writing into this folder; wait for it to "
+                       "finish or choose another output folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield path
+    finally:
+        os.close(fd)

@@ -27,8 +27,10 @@ from models import checkpoint, registry
 from models import ensemble as ensemble_card
 from models.artifact import Artifact
 from optimize import augment, trainer
-from optimize.kd import MERGES, RUNNERS, TEACHER_TTA, LogitCache, TeacherError, TeacherSignal, online_loss_fn
+from optimize.kd import (MERGES, RUNNERS, TEACHER_TTA, CacheMismatch, LogitCache, TeacherError, TeacherSignal,
+                         online_loss_fn)
 from optimize.teacher import ModelConfig, card_for, evaluate_split, summary_json
+from optimize.trainer import ResumeError
 
 log = logging.getLogger(__name__)
 
@@ -185,7 +187,8 @@ def main(argv: list[str] | None = None) -> int:
                             inputs=[cfgio.Input("--teacher", "teacher artifact (.safetensors with its .artifact.json) "
                                                              "or ensemble card (NAME.ensemble.json)")],
                             config_help="TOML with DistillConfig fields and [student] [data] [loop] [aug] tables",
-                            set_example="loop.epochs=3", summary=summary_json)
+                            set_example="loop.epochs=3", summary=summary_json,
+                            errors=(ResumeError, CacheMismatch, TeacherError, FloatingPointError))
 
 
 if __name__ == "__main__":

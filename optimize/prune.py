@@ -39,6 +39,7 @@ from models.artifact import Artifact
 from models.checkpoint import PRUNING_FORMAT, PRUNING_KEY, history_json, layer_widths
 from optimize import augment, trainer
 from optimize.kd import RUNNERS, TEACHER_TTA
+from optimize.trainer import ResumeError
 from ferry import stats
 
 log = logging.getLogger(__name__)
@@ -351,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         inputs=[cfgio.Input("--src", "model file (or its .artifact.json) to prune"),
                 cfgio.Input("--teacher", "teacher artifact for KD recovery (default: the unpruned src)", False)],
         config_help="TOML with PruneConfig keys and [data] [loop] [aug] tables", set_example="ratio=0.6",
-        errors=(PruneError, checkpoint.CheckpointError),
+        errors=(PruneError, checkpoint.CheckpointError, ResumeError, FloatingPointError),
         summary=lambda art: {"artifact": str(art.record_path), "params": art.metrics["params"],
                              "macs": art.metrics["macs"], "agreement_with_parent": art.metrics["agreement_with_parent"],
                              "test_accuracy": art.metrics["test"]["accuracy"]})

@@ -25,6 +25,7 @@ from models import checkpoint, registry
 from models import pretrained as pretrained_io
 from models.artifact import Artifact
 from optimize import augment, trainer
+from optimize.trainer import ResumeError
 from ferry import stats
 
 log = logging.getLogger(__name__)
@@ -152,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     return cfgio.stage_main(TeacherConfig, train_teacher, argv, prog="ferry-teacher",
                             description="Train a FER2013 teacher (resumable).", out="artifacts/teacher",
                             config_help="TOML with [model] [data] [loop] [aug] tables (see recipes/)",
-                            set_example="loop.epochs=5", summary=summary_json)
+                            set_example="loop.epochs=5", summary=summary_json,
+                            errors=(ResumeError, FloatingPointError))
 
 
 if __name__ == "__main__":

@@ -13,8 +13,9 @@ import json
 import logging
 import math
 import os
+import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -27,7 +28,7 @@ from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
-from ferry.io import atomic_path
+from ferry.io import atomic_path, folder_lock
 from ferry_robot.preprocess import Preprocess
 from optimize import augment
 
@@ -218,22 +219,80 @@ def save_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer, state:
             old.unlink(missing_ok=True)
 
 
-def load_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer) -> tuple[TrainState, dict[str, Any]]:
+class ResumeError(ValueError):
+    """A resume state that cannot be continued: unreadable, incomplete, out of range, or another run's."""
+
+
+RESUME_MAX_BYTES = 1 << 30  # one file of a resume state (the main file or a part); ours stay under 25 MB
+
+
+def _safetensors_file(path: Path, whole: Path) -> "safe_open":
+    fresh = f"delete {whole.parent} (or just {whole.name} and its parts) to start afresh"
+    if path.is_symlink() or not path.is_file():
+        raise ResumeError(f"{path}: not a regular file; a resume state is plain files in its work/ folder; {fresh}")
+    size = path.stat().st_size
+    if size > RESUME_MAX_BYTES:
+        raise ResumeError(f"{path}: {size} bytes, more than any resume file ferry writes; {fresh}")
+    try:
+        return safe_open(str(path), framework="pt")
+    except Exception as e:  # safetensors raises its own error types for empty, truncated and garbage files
+        raise ResumeError(f"{path}: not a readable resume state ({type(e).__name__}: {str(e)[:120]}); "
+                          f"{fresh}") from None
+
+
+def read_resume_meta(path: Path) -> dict[str, Any]:
+    """The metadata of a resume state, checked: its keys, its state's fields and its parts (plain names of files
+    beside it, never a path that leaves the folder)."""
     path = Path(path)
-    with safe_open(str(path), framework="pt") as f:
-        meta = json.loads(f.metadata()["ferry_resume"])
+    fresh = f"delete {path.parent} (or just {path.name} and its parts) to start afresh"
+    with _safetensors_file(path, path) as f:
+        raw = (f.metadata() or {}).get("ferry_resume")
+    try:
+        meta = json.loads(raw) if raw is not None else None
+    except ValueError:
+        meta = None
+    if not isinstance(meta, dict) or not {"state", "optimizer", "extra", "parts"} <= set(meta):
+        raise ResumeError(f"{path}: a safetensors file without ferry's resume metadata (state, optimizer, extra, "
+                          f"parts); {fresh}")
+    parts, state = meta["parts"], meta["state"]
+    pattern = re.compile(re.escape(_stem(path)) + r"\.e\d{4,}\.part\d+\.safetensors")
+    if not isinstance(parts, list) or not all(isinstance(n, str) and pattern.fullmatch(n) for n in parts):
+        raise ResumeError(f"{path}: its parts must be files named {_stem(path)}.eNNNN.partN.safetensors beside it, "
+                          f"got {str(parts)[:160]}; {fresh}")
+    names = {f.name for f in fields(TrainState)}
+    if not isinstance(state, dict) or set(state) != names:
+        raise ResumeError(f"{path}: its training state must have exactly {sorted(names)}; {fresh}")
+    ints = ("epoch", "step", "best_epoch", "bad_epochs")
+    if not all(isinstance(state[k], int) and not isinstance(state[k], bool) for k in ints) or \
+            not all(isinstance(state[k], (int, float)) and math.isfinite(state[k]) for k in ("best_acc", "lr_scale")) \
+            or state["epoch"] < 0 or state["step"] < 0 or not -1 <= state["best_epoch"] <= state["epoch"] \
+            or not isinstance(state["history"], list) or len(state["history"]) > state["epoch"]:
+        raise ResumeError(f"{path}: its training state is out of range (epoch {state.get('epoch')!r}, best epoch "
+                          f"{state.get('best_epoch')!r}, step {state.get('step')!r}); {fresh}")
+    return meta
+
+
+def load_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer,
+                meta: dict[str, Any] | None = None) -> tuple[TrainState, dict[str, Any]]:
+    path = Path(path)
+    meta = meta if meta is not None else read_resume_meta(path)
+    with _safetensors_file(path, path) as f:
         tensors = {k: f.get_tensor(k) for k in f.keys()}
-    for name in meta.get("parts", []):
+    for name in meta["parts"]:
         part = path.parent / name
         if not part.exists():
-            raise RuntimeError(f"{path}: its part {name} is missing (a resume state is {path.name} and every "
-                               f"part it names: {meta['parts']}); copy them all into {path.parent}, or delete "
-                               f"{path.name} to start afresh")
-        with safe_open(str(part), framework="pt") as f:
+            raise ResumeError(f"{path}: its part {name} is missing (a resume state is {path.name} and every "
+                              f"part it names: {meta['parts']}); copy them all into {path.parent}, or delete "
+                              f"{path.name} to start afresh")
+        with _safetensors_file(part, path) as f:
             tensors.update({k: f.get_tensor(k) for k in f.keys()})
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    _unflatten_optimizer(opt, {k: v for k, v in tensors.items() if k.startswith("opt.")}, meta["optimizer"])
-    torch.set_rng_state(tensors["rng.torch"])
+    try:
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        _unflatten_optimizer(opt, {k: v for k, v in tensors.items() if k.startswith("opt.")}, meta["optimizer"])
+        torch.set_rng_state(tensors["rng.torch"])
+    except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as e:
+        raise ResumeError(f"{path}: its tensors do not fit this model and optimizer ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:160]}); delete {path.parent} to start afresh") from None
     return TrainState(**meta["state"]), meta["extra"]
 
 
@@ -263,10 +322,20 @@ def fit(
     validation accuracy improves; the model is left with the *last* epoch's weights.
     """
     init_distributed()
+    work_dir = Path(work_dir)
+    if _rank() != 0:  # rank 0 holds the folder's lock for every rank (only it writes there)
+        return _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, aug_cfg, work_dir,
+                    loss_fn, params_fn, on_best, fingerprint, desc, max_epochs_this_run)
+    with folder_lock(work_dir, "training"):
+        return _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, aug_cfg, work_dir,
+                    loss_fn, params_fn, on_best, fingerprint, desc, max_epochs_this_run)
+
+
+def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, aug_cfg, work_dir, loss_fn,
+         params_fn, on_best, fingerprint, desc, max_epochs_this_run) -> TrainState:
     rank, world = _rank(), _world()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     resume_path = work_dir / "resume.safetensors"
     fingerprint = _semantic(json.loads(json.dumps(fingerprint or {})))
@@ -280,11 +349,15 @@ def fit(
     opt = (torch.optim.AdamW(groups, lr=cfg.lr) if cfg.optimizer == "adamw"
            else torch.optim.Adam(groups, lr=cfg.lr))
     state = TrainState()
-    if resume_path.exists():
-        state, extra = load_resume(resume_path, model, opt)
-        if extra.get("fingerprint") != fingerprint:
-            raise RuntimeError(f"{resume_path} belongs to another run (config or data differ); delete {work_dir} "
-                               f"or pick another out_dir to start afresh")
+    if resume_path.exists() or resume_path.is_symlink():
+        meta = read_resume_meta(resume_path)
+        if not isinstance(meta["extra"], dict) or meta["extra"].get("fingerprint") != fingerprint:
+            raise ResumeError(f"{resume_path} belongs to another run (config or data differ); delete {work_dir} "
+                              f"or pick another out_dir to start afresh")
+        if meta["state"]["epoch"] > cfg.epochs:
+            raise ResumeError(f"{resume_path} has run {meta['state']['epoch']} epochs, more than this run's "
+                              f"{cfg.epochs}; delete {work_dir} or pick another out_dir to start afresh")
+        state, extra = load_resume(resume_path, model, opt, meta)
         log.info("%s: resumed from %s at epoch %d (best %.4f @ %d)", desc, resume_path, state.epoch,
                  state.best_acc, state.best_epoch)
     net: nn.Module = model

@@ -18,32 +18,40 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from export.onnx_export import ExportConfig, export
-from export.quantize import QuantizeConfig, quantize
+from export.onnx_export import ExportConfig, FaceError, ParityError, export
+from export.quantize import QuantizationError, QuantizeConfig, quantize
 from ferry import config as cfgio
 from ferry.data import DataError, resolve_data_dir
+from ferry.io import Busy, folder_lock
 from ferry.splits import DataConfig, prepare_source, resolve_source
 from models import ensemble as ensemble_card
 from models.artifact import Artifact, ArtifactError
+from models.checkpoint import CheckpointError
 from optimize.augment import AugConfig
 from optimize.distill import DistillConfig, distill
-from optimize.kd import TeacherError, TeacherSignal
-from optimize.prune import PruneConfig, prune
+from optimize.kd import CacheMismatch, TeacherError, TeacherSignal
+from optimize.prune import PruneConfig, PruneError, prune
 from optimize.teacher import TeacherConfig, train_teacher
-from optimize.trainer import LoopConfig
+from optimize.trainer import LoopConfig, ResumeError
 
 log = logging.getLogger(__name__)
 
 STAGES = ("teacher", "distill", "prune", "export", "quantize")
+# what a stage raises for input it finds bad while running; anything else is a bug and keeps its traceback
+STAGE_ERRORS: tuple[type[BaseException], ...] = (
+    Busy, ResumeError, cfgio.ConfigError, DataError, ArtifactError, ensemble_card.CardError, TeacherError,
+    CacheMismatch, PruneError, CheckpointError, ParityError, FaceError, QuantizationError, FloatingPointError)
 
 
 @dataclass(frozen=True)
 class Recipe:
     out_dir: str = "artifacts/run"
-    teacher_checkpoint: str = ""  # an existing teacher artifact; "" or missing file = train [teacher]
+    teacher_checkpoint: str = ""  # an existing teacher artifact or ensemble card; "" = train [teacher]
+    train_teacher_if_missing: bool = False  # a teacher_checkpoint that does not exist: train [teacher] (else error)
     stages: tuple[str, ...] = ("distill", "prune", "export", "quantize")
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
@@ -79,6 +87,15 @@ def stage_configs(recipe: Recipe, source: str) -> tuple[PruneConfig, ExportConfi
 
 
 def run(recipe: Recipe) -> dict[str, Artifact]:
+    """Run the recipe's stages into ``out_dir``, holding its lock (a second run into the same folder is refused;
+    under torchrun, rank 0 holds it for every rank)."""
+    if int(os.environ.get("RANK", "0")) != 0:
+        return _run(recipe)
+    with folder_lock(recipe.out_dir, "pipeline run"):
+        return _run(recipe)
+
+
+def _run(recipe: Recipe) -> dict[str, Artifact]:
     out = Path(recipe.out_dir)
     arts: dict[str, Artifact] = {}
     # resolve the data once (loud banner when it is the embedded default) and hand it to every stage
@@ -96,6 +113,9 @@ def run(recipe: Recipe) -> dict[str, Artifact]:
         arts["teacher"] = Artifact.load(tck)
         log.info("pipeline: teacher %s (%s)", arts["teacher"].name, tck)
     else:
+        if tck is not None and not recipe.train_teacher_if_missing:
+            raise TeacherError(f"teacher_checkpoint {tck} does not exist; fix the path, or set "
+                               "train_teacher_if_missing = true in the recipe to train [teacher] into it")
         if tck is not None:
             log.warning("pipeline: teacher checkpoint %s not found: training [teacher] %s", tck, recipe.teacher.name)
         arts["teacher"] = train_teacher(recipe.teacher, out / "teacher")
@@ -141,10 +161,20 @@ def main(argv: list[str] | None = None) -> int:
             ensemble_card.read(tck)  # a bad card (missing or changed member, bad weights) is bad input
         elif tck is not None and tck.exists():
             Artifact.load(tck)  # a broken teacher record is bad input too: say so before anything runs
+        elif tck is not None and not recipe.train_teacher_if_missing:
+            raise TeacherError(f"teacher_checkpoint {tck} does not exist; fix the path, or set "
+                               "train_teacher_if_missing = true in the recipe to train [teacher] into it")
+        out = Path(recipe.out_dir)
+        if out.exists() and not out.is_dir():
+            raise cfgio.ConfigError(f"out_dir {out} is a file; choose a folder (or a path that does not exist)")
     except (cfgio.ConfigError, DataError, ArtifactError, ensemble_card.CardError, TeacherError) as e:
         log.error("pipeline: %s", e)
         return 2
-    arts = run(recipe)
+    try:
+        arts = run(recipe)
+    except STAGE_ERRORS as e:  # found while running (a resume state, a busy folder, a failed check): one line
+        log.error("pipeline: %s", e)
+        return 1
     print(json.dumps({k: str(a.record_path) for k, a in arts.items()}))
     return 0
 

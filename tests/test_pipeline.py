@@ -87,6 +87,14 @@ def _bad_recipe_cases():
         ("override typo", "", ["--set", "prune.ratoi=0.3"], "unknown key(s) ['ratoi']"),
         ("missing --data", "", ["--data", "{tmp}/no-such-fer2013"], "does not exist"),
         ("broken teacher record", 'teacher_checkpoint = "{tmp}/t.safetensors"\n', [], "no artifact record"),
+        ("teacher checkpoint missing", 'teacher_checkpoint = "{tmp}/typo.safetensors"\n', [],
+         "typo.safetensors does not exist; fix the path, or set train_teacher_if_missing = true"),
+        ("out_dir is a file", 'out_dir = "{tmp}/t.safetensors"\n', [], "is a file"),
+        ("lr inf", "[distill.loop]\nlr = inf\n", [], "lr"),
+        ("weight decay nan", "[distill.loop]\nweight_decay = nan\n", [], "weight_decay"),
+        ("framing file missing", '[distill.aug]\nframing = "{tmp}/none.json"\nframing_p = 0.5\n', [],
+         "is not a regular file"),
+        ("framing_p without file", "[distill.aug]\nframing_p = 0.5\n", [], "framing_p > 0 needs framing"),
     ]
 
 
@@ -103,6 +111,38 @@ def test_main_reports_bad_input_in_one_line_before_training(tmp_path: Path, monk
         recipe.write_text(toml.format(tmp=tmp_path))
     args = ["--recipe", str(recipe)] + [a.format(tmp=tmp_path) for a in argv]
     assert pipeline.main(args) == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and fragment in errors[0] and "\n" not in errors[0], errors
+    assert capsys.readouterr().out == ""
+
+
+def test_a_missing_teacher_is_trained_only_when_the_recipe_says_so(tmp_path: Path, monkeypatch) -> None:
+    seen = []
+    monkeypatch.setattr(pipeline, "run", lambda r: seen.append(r) or {})
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(f'teacher_checkpoint = "{tmp_path}/later.safetensors"\ntrain_teacher_if_missing = true\n'
+                      f'out_dir = "{tmp_path}/run"\n')
+    assert pipeline.main(["--recipe", str(recipe)]) == 0 and seen[0].train_teacher_if_missing
+
+
+@pytest.mark.parametrize("what", ["resume state", "busy folder"])
+def test_errors_found_while_running_are_one_line_and_exit_1(tmp_path: Path, monkeypatch, caplog, capsys, what):
+    from ferry.io import folder_lock
+    from optimize.trainer import ResumeError
+
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(f'out_dir = "{tmp_path}/run"\n')
+    if what == "resume state":
+        def spoiled(r):
+            raise ResumeError(f"{tmp_path}/run/student/work/resume.safetensors: not a readable resume state")
+        monkeypatch.setattr(pipeline, "_run", spoiled)
+        assert pipeline.main(["--recipe", str(recipe)]) == 1
+        fragment = "not a readable resume state"
+    else:
+        monkeypatch.setattr(pipeline, "_run", lambda r: pytest.fail("a second run into a busy folder ran"))
+        with folder_lock(tmp_path / "run", "pipeline run"):
+            assert pipeline.main(["--recipe", str(recipe)]) == 1
+        fragment = "another pipeline run"
     errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
     assert len(errors) == 1 and fragment in errors[0] and "\n" not in errors[0], errors
     assert capsys.readouterr().out == ""

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +72,7 @@ def test_resume_state_in_parts_each_under_the_limit_resumes_exactly(tmp_path: Pa
 
     missing = parts[-1].read_bytes()
     parts[-1].unlink()
-    with pytest.raises(RuntimeError, match=f"its part {parts[-1].name} is missing"):
+    with pytest.raises(trainer.ResumeError, match=f"its part {parts[-1].name} is missing"):
         _fit(work, 3)
     parts[-1].write_bytes(missing)
     resumed, st = _fit(work, 3)
@@ -87,9 +88,117 @@ def test_resume_refuses_a_different_run(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = registry.build("fer_vgg", widths=(4, 8), depth=1)
     x, y = _data()
-    with pytest.raises(RuntimeError, match="belongs to another run"):
+    with pytest.raises(trainer.ResumeError, match="belongs to another run"):
         trainer.fit(model, x, y, x, y, Preprocess(), trainer.LoopConfig(epochs=2, threads=1), augment.AugConfig(),
                     tmp_path / "w", fingerprint={"t": 2})
+
+
+def _meta_edit(edit):
+    def apply(path: Path) -> None:
+        from safetensors import safe_open
+        from safetensors.torch import save_file
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = json.loads(f.metadata()["ferry_resume"])
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        edit(meta)
+        save_file(tensors, str(path), metadata={"ferry_resume": json.dumps(meta)})
+    return apply
+
+
+def _state(**kw):
+    return _meta_edit(lambda m: m["state"].update(kw))
+
+
+def _write(data: bytes):
+    return lambda path: path.write_bytes(data)
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[:200])
+
+
+def _symlink(path: Path) -> None:
+    real = path.with_name("elsewhere.safetensors")
+    path.rename(real)
+    path.symlink_to(real)
+
+
+def _fifo(path: Path) -> None:
+    path.unlink()
+    os.mkfifo(path)
+
+
+def _no_meta(path: Path) -> None:
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(path))
+
+
+def _other_model(path: Path) -> None:  # the same fingerprint, another architecture's tensors
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    tensors = {k: (torch.zeros(3, *v.shape[1:]) if k.startswith("model.") and v.ndim > 1 else v)
+               for k, v in tensors.items()}
+    save_file(tensors, str(path), metadata=meta)
+
+
+BAD_RESUMES = [  # (id, how the state is spoiled, fragment of the one-line error); each found before training
+    ("empty", _write(b""), "not a readable resume state"),
+    ("truncated", _truncate, "not a readable resume state"),
+    ("garbage", _write(b"\x07" * 4096), "not a readable resume state"),
+    ("no ferry metadata", _no_meta, "without ferry's resume metadata"),
+    ("metadata not JSON", lambda p: _meta_edit(lambda m: None)(p) or _rewrite_raw(p, "{not json"),
+     "without ferry's resume metadata"),
+    ("part escapes the folder", _meta_edit(lambda m: m.update(parts=["../../etc/passwd"])), "its parts must be"),
+    ("part absolute", _meta_edit(lambda m: m.update(parts=["/tmp/resume.e0001.part1.safetensors"])),
+     "its parts must be"),
+    ("part missing", _meta_edit(lambda m: m.update(parts=["resume.e0001.part1.safetensors"])), "is missing"),
+    ("epoch 1e9", _state(epoch=10 ** 9), "more than this run's 3"),
+    ("epoch float", _state(epoch=1.5), "out of range"),
+    ("epoch negative", _state(epoch=-1), "out of range"),
+    ("best epoch after epoch", _state(best_epoch=7), "out of range"),
+    ("best_acc NaN", _state(best_acc=float("nan")), "out of range"),
+    ("state key missing", _meta_edit(lambda m: m["state"].pop("step")), "must have exactly"),
+    ("state key unknown", _state(mood="good"), "must have exactly"),
+    ("another run", _meta_edit(lambda m: m["extra"].update(fingerprint={"t": 99})), "belongs to another run"),
+    ("another model", _other_model, "do not fit this model"),
+    ("symlink", _symlink, "not a regular file"),
+    ("fifo", _fifo, "not a regular file"),
+]
+
+
+def _rewrite_raw(path: Path, raw_meta: str) -> None:
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(path), framework="pt") as f:
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    save_file(tensors, str(path), metadata={"ferry_resume": raw_meta})
+
+
+@pytest.mark.parametrize("spoil, fragment", [c[1:] for c in BAD_RESUMES], ids=[c[0] for c in BAD_RESUMES])
+def test_a_bad_resume_state_is_one_line_and_nothing_trains(tmp_path: Path, spoil, fragment) -> None:
+    work = tmp_path / "w"
+    _fit(work, 3, max_run=1)
+    spoil(work / "resume.safetensors")
+    with pytest.raises(trainer.ResumeError, match=fragment) as e:
+        _fit(work, 3)
+    assert "\n" not in str(e.value) and str(work) in str(e.value)
+
+
+def test_two_trainings_into_one_folder_the_second_is_refused(tmp_path: Path) -> None:
+    from ferry.io import Busy, folder_lock
+
+    work = tmp_path / "w"
+    with folder_lock(work, "training"):  # another process's run, as far as this one can tell (flock per open)
+        with pytest.raises(Busy, match=f"{work}: another training .pid {os.getpid()}. is writing"):
+            _fit(work, 1)
+    _fit(work, 1)  # free again once the holder is done
 
 
 _KILL_SCRIPT = textwrap.dedent("""
@@ -151,6 +260,57 @@ def test_augmentation_is_reproducible_from_seed_and_epoch() -> None:
     flipped[0, augment.SCALE] = flipped[0, augment.CONTRAST] = flipped[0, augment.FLIP] = 1
     torch.testing.assert_close(augment.apply(imgs[:1], flipped)[0, 0], imgs[0].float().flip(-1), atol=1e-3,
                                rtol=0)
+
+
+def _framing_file(path: Path, rows) -> Path:
+    path.write_text(json.dumps({"samples_k_dx_dy": rows}))
+    return path
+
+
+def test_framing_augmentation_draws_the_robots_scale_and_shift(tmp_path: Path) -> None:
+    """With framing_p = 1 every face takes (SCALE, TX, TY) = (1/k, -dx, -dy) of a measured YuNet box-to-crop sample
+    (within the jitter); framing_p = 0.5 mixes them with the uniform draw; the other columns are the same stream."""
+    rows = [[1.25, 0.05, -0.04], [0.8, -0.02, 0.06]] * 15
+    f = _framing_file(tmp_path / "framing.json", rows)
+    base = augment.AugConfig(rotation=15.0, zoom=0.15, shift=0.12)
+    framed = augment.AugConfig(rotation=15.0, zoom=0.15, shift=0.12, framing=str(f), framing_p=1.0,
+                               framing_jitter=0.0)
+    g = augment.sample_params(400, framed, augment.epoch_generator(0, 0))
+    u = augment.sample_params(400, base, augment.epoch_generator(0, 0))
+    got = {(round(float(a), 4), round(float(b), 4), round(float(c), 4))
+           for a, b, c in g[:, [augment.SCALE, augment.TX, augment.TY]]}
+    assert got == {(0.8, -0.05, 0.04), (1.25, 0.02, -0.06)}
+    others = [c for c in range(augment.N_PARAMS) if c not in (augment.SCALE, augment.TX, augment.TY)]
+    assert torch.equal(g[:, others], u[:, others])  # rotation, flip, photometric and erasing as without framing
+    half = augment.sample_params(4000, replace(framed, framing_p=0.5, framing_sha256=""),
+                                 augment.epoch_generator(0, 0))
+    share = float(((half[:, augment.SCALE] - 0.8).abs() < 1e-6).float().mean()
+                  + ((half[:, augment.SCALE] - 1.25).abs() < 1e-6).float().mean())
+    assert 0.45 < share < 0.55
+    jit = augment.sample_params(400, replace(framed, framing_jitter=0.02, framing_sha256=""),
+                                augment.epoch_generator(0, 0))
+    assert float((jit[:, augment.SCALE] - g[:, augment.SCALE]).abs().max()) <= 0.02 + 1e-6
+
+
+def test_framing_file_is_pinned_and_checked(tmp_path: Path) -> None:
+    rows = [[1.0 + i / 100, 0.0, 0.0] for i in range(30)]
+    f = _framing_file(tmp_path / "framing.json", rows)
+    cfg = augment.AugConfig(framing=str(f), framing_p=0.5)
+    assert len(cfg.framing_sha256) == 64 and cfg.to_dict()["framing_sha256"] == cfg.framing_sha256
+    assert "framing" not in augment.AugConfig().to_dict()  # records and cache keys of framing-free runs unchanged
+    _framing_file(f, rows[:-1] + [[1.5, 0.0, 0.0]])  # another measurement under the same name
+    with pytest.raises(ValueError, match="the config pins"):
+        augment.AugConfig(framing=str(f), framing_p=0.5, framing_sha256=cfg.framing_sha256)
+    for bad, match in [([[1.0, 0.0, 0.0]] * 5, ">= 20 rows"), ([[float("nan"), 0, 0]] * 30, "finite"),
+                       ([[5.0, 0, 0]] * 30, "0.3 < k < 3"), ([[1.0, 0.9, 0]] * 30, r"\|dx\|")]:
+        g = _framing_file(tmp_path / f"bad{len(match)}.json", bad)
+        with pytest.raises(ValueError, match=match):
+            augment.AugConfig(framing=str(g), framing_p=0.5)
+    (tmp_path / "nosamples.json").write_text("{}")
+    with pytest.raises(ValueError, match="no usable samples_k_dx_dy"):
+        augment.AugConfig(framing=str(tmp_path / "nosamples.json"), framing_p=0.5)
+    with pytest.raises(ValueError, match="framing_p must be in"):
+        augment.AugConfig(framing=str(f), framing_p=1.5)
 
 
 def test_resume_ignores_execution_only_settings(tmp_path: Path) -> None:
