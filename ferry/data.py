@@ -176,9 +176,17 @@ def load_folder(root: str | os.PathLike, *, subdirs: tuple[str, ...] = ("train",
 
 
 # ---------------------------------------------------------------------------------------------------------- csv
+MAX_CSV_BYTES = 1 << 30
+
+
 def load_csv(path: str | os.PathLike, *, cache_dir: Path | None = None, size: tuple[int, int] = (48, 48)) -> FerData:
     """Read the original Kaggle ``fer2013.csv`` (``emotion,pixels,Usage``); errors name the row and column."""
     path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: not a regular file; give FER2013's fer2013.csv or its image folder")
+    if path.stat().st_size > MAX_CSV_BYTES:
+        raise DataError(f"{path}: {path.stat().st_size} bytes, more than any FER2013 CSV (fer2013.csv is 301 MB; "
+                        f"limit {MAX_CSV_BYTES})")
     raw = path.read_bytes()
     digest = hashlib.sha256(f"ferry-csv-v{CACHE_VERSION}:{size}".encode() + raw).hexdigest()
     cached = _cache_get(cache_dir, digest)
@@ -186,7 +194,17 @@ def load_csv(path: str | os.PathLike, *, cache_dir: Path | None = None, size: tu
         cached.source = str(path)
         return cached
     n_pix = size[0] * size[1]
-    reader = csv.reader(raw.decode("utf-8-sig").splitlines())
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[:e.start].count(b"\n") + 1
+        raise DataError(f"{path}: row {line}: byte {raw[e.start]:#04x} is not UTF-8 (FER2013's CSV is ASCII: "
+                        f"digits, spaces, commas and the Usage words); re-save it as UTF-8") from None
+    try:
+        rows_in = list(csv.reader(text.splitlines()))
+    except csv.Error as e:  # e.g. a field over csv.field_size_limit(): a row that is not FER2013's
+        raise DataError(f"{path}: not a FER2013 CSV ({e}; a pixels field is 2,304 numbers, < 10 kB)") from None
+    reader = iter(rows_in)
     header = next(reader, None)
     if header is None:
         raise DataError(f"{path}: empty CSV; expected header emotion,pixels,Usage")
@@ -194,8 +212,11 @@ def load_csv(path: str | os.PathLike, *, cache_dir: Path | None = None, size: tu
     missing = [c for c in ("emotion", "pixels") if c not in header]
     if missing:
         raise DataError(f"{path}: missing column(s) {missing}; header is {header}, expected emotion,pixels,Usage")
+    if "Usage" not in header:
+        raise DataError(f"{path}: no 'Usage' column; header is {header}. ferry takes Training from PublicTest faces "
+                        "by it (Training, PublicTest, PrivateTest): use the original fer2013.csv")
     ie, ip = header.index("emotion"), header.index("pixels")
-    iu = header.index("Usage") if "Usage" in header else None
+    iu = header.index("Usage")
     images, labels, splits, keys = [], [], [], []
     for row_no, row in enumerate(reader, start=2):  # row 1 is the header
         if not row:
@@ -209,12 +230,13 @@ def load_csv(path: str | os.PathLike, *, cache_dir: Path | None = None, size: tu
             raise DataError(f"{path}: row {row_no}, column 'emotion': {label} is outside 0-6")
         try:
             pix = np.array(row[ip].split(), dtype=np.int64)
-        except (ValueError, IndexError):
-            raise DataError(f"{path}: row {row_no}, column 'pixels': not a list of space-separated integers") from None
+        except (ValueError, IndexError, OverflowError):
+            raise DataError(f"{path}: row {row_no}, column 'pixels': not a list of space-separated integers "
+                            "in 0-255") from None
         if pix.size != n_pix or pix.min(initial=0) < 0 or pix.max(initial=0) > 255:
             raise DataError(f"{path}: row {row_no}, column 'pixels': expected {n_pix} integers in 0-255, "
                             f"got {pix.size} values in [{pix.min(initial=0)}, {pix.max(initial=0)}]")
-        usage = row[iu].strip() if iu is not None and iu < len(row) else "Training"
+        usage = row[iu].strip() if iu < len(row) else "<missing>"
         if usage not in SPLITS:
             raise DataError(f"{path}: row {row_no}, column 'Usage': {usage!r} is not one of {list(SPLITS)}")
         images.append(pix.astype(np.uint8).reshape(size))

@@ -81,13 +81,33 @@ def test_csv_layout(tmp_path: Path) -> None:
         (["3,{px},Training", "3,{bad},Training"], "emotion,pixels,Usage", r"row 3, column 'pixels'"),
         (["3,{px},Validation"], "emotion,pixels,Usage", r"row 2, column 'Usage'"),
         (["{px},Training"], "pixels,Usage", r"missing column\(s\) \['emotion'\]"),
+        (["3,{px}"], "emotion,pixels", r"no 'Usage' column; header is \['emotion', 'pixels'\]"),
+        (["3,{px}"], "emotion,pixels,Usage", r"row 2, column 'Usage': '<missing>'"),
+        (["3,{big},Training"], "emotion,pixels,Usage", r"row 2, column 'pixels': not a list of .* integers"),
+        (["3,{huge},Training"], "emotion,pixels,Usage", r"not a FER2013 CSV \(field larger than field limit"),
+        (["3,{px},Training", "3,{px},Tr\xe4ining"], "emotion,pixels,Usage", r"row 3: byte 0xe4 is not UTF-8"),
     ],
+    ids=["short pixels", "emotion text", "emotion 9", "pixels text", "usage unknown", "no emotion column",
+         "no usage column", "usage missing", "pixel over 2^64", "field over 131072", "latin-1"],
 )
 def test_bad_csv_names_row_and_column(tmp_path: Path, rows: list[str], header: str, match: str) -> None:
     px = " ".join(["7"] * 2304)
     bad = " ".join(["7"] * 2303 + ["abc"])
-    f = _csv(tmp_path / "bad.csv", [r.format(px=px, bad=bad) for r in rows], header)
-    with pytest.raises(data.DataError, match=match):
+    big = " ".join(["7"] * 2303 + [str(2 ** 70)])
+    huge = "7 " * 70_000
+    f = tmp_path / "bad.csv"
+    f.write_bytes("\n".join([header, *[r.format(px=px, bad=bad, big=big, huge=huge) for r in rows]]).encode("latin-1")
+                  + b"\n")
+    with pytest.raises(data.DataError, match=match) as e:
+        data.load_csv(f)
+    assert "\n" not in str(e.value) and str(f) in str(e.value)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "folder named .csv"])
+def test_a_csv_that_is_not_a_regular_file_is_refused_at_once(tmp_path: Path, kind: str) -> None:
+    f = tmp_path / "fer2013.csv"
+    os.mkfifo(f) if kind == "fifo" else f.mkdir()
+    with pytest.raises(data.DataError, match="not a regular file"):
         data.load_csv(f)
 
 
