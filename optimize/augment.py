@@ -82,11 +82,7 @@ class AugConfig:
 
 
 @functools.lru_cache(maxsize=8)
-def _read_framing(path: str, mtime_ns: int, size: int) -> tuple[torch.Tensor, str]:
-    if size > 16 << 20:
-        raise ValueError(f"AugConfig: framing file {path} is {size} bytes; a framing measurement is far smaller")
-    with open(path, "rb") as f:
-        raw = f.read()
+def _parse_framing(raw: bytes, path: str) -> torch.Tensor:
     try:
         rows = json.loads(raw)["samples_k_dx_dy"]
         a = torch.tensor(rows, dtype=torch.float64)
@@ -101,20 +97,21 @@ def _read_framing(path: str, mtime_ns: int, size: int) -> tuple[torch.Tensor, st
             and (dy.abs() < 0.5).all()):
         raise ValueError(f"AugConfig: framing file {path}: samples must be finite with 0.3 < k < 3 and "
                          "|dx|, |dy| < 0.5")
-    return torch.stack([1.0 / k, -dx, -dy], 1).float(), hashlib.sha256(raw).hexdigest()
+    return torch.stack([1.0 / k, -dx, -dy], 1).float()
 
 
 def framing_samples(path: str) -> tuple[torch.Tensor, str]:
-    """(n, 3) rows of (SCALE, TX, TY) equivalent to the robot's measured framing, and the file's sha256."""
+    """(n, 3) rows of (SCALE, TX, TY) equivalent to the robot's measured framing, and the file's sha256 (the file
+    is read on every call, so what is drawn is always what the hash says)."""
     if not os.path.isfile(path):
         raise ValueError(f"AugConfig: framing file {path!r} is not a regular file; write it with "
                          "benchmarks/bench_framing.py --out PATH")
-    st = os.stat(path)
-    return _read_framing(os.path.abspath(path), st.st_mtime_ns, st.st_size)
-
-
-def epoch_generator(seed: int, epoch: int) -> torch.Generator:
-    return torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
+    size = os.stat(path).st_size
+    if size > 16 << 20:
+        raise ValueError(f"AugConfig: framing file {path} is {size} bytes; a framing measurement is far smaller")
+    with open(path, "rb") as f:
+        raw = f.read()
+    return _parse_framing(raw, path), hashlib.sha256(raw).hexdigest()
 
 
 def sample_params(n: int, cfg: AugConfig, gen: torch.Generator) -> torch.Tensor:
