@@ -23,6 +23,7 @@ from typing import Any, List, Optional, Sequence
 
 import numpy as np
 
+from ferry_robot import onnxfile
 from ferry_robot import tta as tta_mod
 
 log = logging.getLogger(__name__)
@@ -36,6 +37,9 @@ def softmax(x: np.ndarray) -> np.ndarray:
     z = x - x.max(axis=1, keepdims=True)
     e = np.exp(z)
     return (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+MAX_MODEL_BYTES = 512 << 20  # the robot allows ~150 MB of model files in all
 
 
 class Classifier:
@@ -60,10 +64,31 @@ class Classifier:
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        size = os.path.getsize(str(model_path))
+        if size > MAX_MODEL_BYTES:
+            raise ClassifierError("{}: {} bytes, more than the robot's model budget allows (limit {})".format(
+                model_path, size, MAX_MODEL_BYTES))
+        with open(str(model_path), "rb") as f:
+            blob = f.read(MAX_MODEL_BYTES + 1)
         try:
-            self.session = ort.InferenceSession(str(model_path), sess_options=so, providers=["CPUExecutionProvider"])
+            external = onnxfile.external_tensors(blob)
+        except onnxfile.NotONNX as e:
+            raise ClassifierError("{}: cannot load it as an ONNX model (not a well-formed ONNX file: {}); re-export "
+                                  "the model or re-write the bundle".format(model_path, e))
+        if external:
+            raise ClassifierError("{}: tensor(s) {} keep their data in ONNX external data files, which no sha256 "
+                                  "of the bundle covers; re-export the model as one self-contained file".format(
+                                      model_path, external[:5]))
+        try:
+            # from the bytes, not the path: what runs is exactly what was read (and hashed by the bundle reader),
+            # and a model whose tensors live in external data files, which no sha256 covers, cannot load at all
+            self.session = ort.InferenceSession(blob, sess_options=so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own pybind exception types (InvalidProtobuf, Fail, ...)
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            if "external" in first.lower():
+                raise ClassifierError("{}: its tensors are in ONNX external data files, which a bundle does not "
+                                      "carry; re-export the model as one self-contained file ({})".format(
+                                          model_path, first[:200]))
             raise ClassifierError("{}: onnxruntime cannot load it as an ONNX model ({}); re-export the model or "
                                   "re-write the bundle".format(model_path, first[:300]))
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()

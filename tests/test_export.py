@@ -93,6 +93,27 @@ def test_external_data_path(src, crops, tmp_path):
     assert not data.exists()
 
 
+def test_the_robot_refuses_a_model_with_external_data_wherever_it_runs(src, crops, tmp_path, monkeypatch):
+    """A model whose weights sit in an external data file (covered by no sha256 of a bundle) never loads in the
+    robot's classifier, also when the working directory holds the data file (onnxruntime would find it there)."""
+    from ferry_robot import onnxfile
+    from ferry_robot.classifier import Classifier, ClassifierError
+
+    art = E.export(src, E.ExportConfig(name="ext", parity_n=8, external_data_threshold=1024), tmp_path,
+                   faces=crops[:8])
+    external = onnxfile.external_tensors(art.path.read_bytes())
+    graph_only = onnx.load(str(art.path), load_external_data=False)
+    assert sorted(external) == sorted(t.name for t in graph_only.graph.initializer
+                                      if t.data_location == onnx.TensorProto.EXTERNAL) and external
+    for cwd in (tmp_path, tmp_path.parent):
+        monkeypatch.chdir(cwd)
+        with pytest.raises(ClassifierError, match="external data files, which no sha256"):
+            Classifier(str(art.path), LABELS)
+    whole = E.export(src, E.ExportConfig(name="whole", parity_n=8), tmp_path / "w", faces=crops[:8])
+    assert onnxfile.external_tensors(whole.path.read_bytes()) == []
+    assert Classifier(str(whole.path), LABELS).session is not None
+
+
 def test_config_validation_lists_every_problem():
     with pytest.raises(ValueError) as e:
         E.ExportConfig(opset=13, parity_n=1, atol=0, parity_split="Val")

@@ -156,8 +156,35 @@ def test_manifest_is_checked_against_the_model_at_load(tmp_path, edit, fragment)
 
 
 def test_a_file_that_is_not_onnx_is_reported(tmp_path) -> None:
-    with pytest.raises(BundleError, match="onnxruntime cannot load it as an ONNX model"):
+    with pytest.raises(BundleError, match="cannot load it as an ONNX model"):
         load_bundle(make_bundle(tmp_path / "b", model_bytes=b"not an onnx model" * 50))
+
+
+def _pb(field: int, payload: bytes) -> bytes:  # one length-delimited protobuf field (payload < 128 bytes)
+    return bytes([field << 3 | 2, len(payload)]) + payload
+
+
+def test_a_model_with_external_data_is_refused_without_the_onnx_package(tmp_path) -> None:
+    """The robot has no ``onnx`` package: the reader finds external-data tensors in the wire format itself, in the
+    graph's initializers and in a subgraph's tensor attribute, so weights outside model.onnx (which no sha256
+    covers) never load."""
+    from ferry_robot import onnxfile
+
+    external = _pb(8, b"w") + bytes([14 << 3, 1])  # TensorProto{name: "w", data_location: EXTERNAL}
+    inline = _pb(8, b"b") + _pb(9, b"\x00" * 4)  # TensorProto{name: "b", raw_data}
+    graph = _pb(5, inline) + _pb(5, external)
+    assert onnxfile.external_tensors(_pb(7, graph)) == ["w"]
+    sub = _pb(1, _pb(5, _pb(6, _pb(5, _pb(13, _pb(1, b"location")) + _pb(8, b"deep")))))  # node.attr.g.init
+    assert onnxfile.external_tensors(_pb(7, _pb(5, inline) + sub)) == ["deep"]
+    with open(os.path.join(TINY_BUNDLE, TINY["model"]["file"]), "rb") as f:
+        assert onnxfile.external_tensors(f.read()) == []
+    path = tmp_path / "m.onnx"
+    path.write_bytes(_pb(7, graph))
+    with pytest.raises(ClassifierError, match=r"tensor\(s\) \['w'\] keep their data in ONNX external data files"):
+        Classifier(str(path), LABELS)
+    for junk in (b"", b"\xff" * 64, b"\x3a\x05abc"):
+        with pytest.raises(onnxfile.NotONNX):
+            onnxfile.external_tensors(junk)
 
 
 def test_declared_kind_is_checked_by_a_test_call() -> None:

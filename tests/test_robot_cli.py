@@ -267,7 +267,7 @@ BAD_INPUTS = [
     ("model-probabilities-are-logits", lambda t: ["--model", _bundle(lambda m: m["output"].update(
         kind="probabilities"))(t), "--image", IMG(t)], 2, "set output.kind to 'logits'"),
     ("model-not-onnx", lambda t: ["--model", _bundle(model_bytes=b"\x00garbage" * 100)(t), "--image", IMG(t)], 2,
-     "onnxruntime cannot load it as an ONNX model"),
+     "cannot load it as an ONNX model"),
     ("tta-unknown", lambda t: ["--model", _bundle(lambda m: m.update(tta={"mode": "rot90"}))(t), "--image", IMG(t)],
      2, "tta.mode must be one of"),
     ("detector-file-missing", lambda t: ["--model", _remove(YUNET, detector=True)(t), "--image", IMG(t)], 2,
