@@ -114,6 +114,10 @@ def framing_samples(path: str) -> tuple[torch.Tensor, str]:
     return _parse_framing(raw, path), hashlib.sha256(raw).hexdigest()
 
 
+def epoch_generator(seed: int, epoch: int) -> torch.Generator:
+    return torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
+
+
 def sample_params(n: int, cfg: AugConfig, gen: torch.Generator) -> torch.Tensor:
     """(n, N_PARAMS) float32 parameter rows; identity rows when augmentation is disabled."""
     u = torch.rand(n, N_PARAMS, generator=gen)
