@@ -61,6 +61,11 @@ class FaceError(ValueError):
     """No real faces are available for a check (names the source and what to set)."""
 
 
+# The TorchScript exporter's newest opset in torch 2.14 (the dynamo exporter goes to 23), and one the robot's
+# onnxruntime on Python 3.8 (1.19) runs.
+MAX_OPSET = 20
+
+
 @dataclass(frozen=True)
 class ExportConfig:
     name: str = ""  # output name; "" = the source artifact's name
@@ -75,8 +80,8 @@ class ExportConfig:
 
     def __post_init__(self) -> None:
         errs = []
-        if self.opset < 17:
-            errs.append(f"opset must be >= 17, got {self.opset}")
+        if not 17 <= self.opset <= MAX_OPSET:
+            errs.append(f"opset must be >= 17 and <= {MAX_OPSET}, got {self.opset}")
         if self.parity_n < 2:
             errs.append(f"parity_n must be >= 2 (a batch-N run checks the dynamic batch), got {self.parity_n}")
         if self.parity_split not in SPLITS:

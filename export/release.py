@@ -52,12 +52,41 @@ def choose(report: dict[str, Any], which: str | None = None) -> dict[str, Any]:
     return chosen
 
 
+MAX_REPORT_BYTES = 64 << 20
+
+
+class ReportError(ReleaseError):
+    """The --report given is not a profile report (bad input: exit 2)."""
+
+
+def read_report(path: Path) -> dict[str, Any]:
+    """A profile report (profile.json from ``nox -s profile``), checked for what release reads from it."""
+    path = Path(path)
+    hint = "give the profile.json that `nox -s profile` wrote (reports/profile/profile.json)"
+    if not path.is_file() or path.stat().st_size > MAX_REPORT_BYTES:
+        raise ReportError(f"{path}: not a regular file of at most {MAX_REPORT_BYTES} bytes; {hint}")
+    try:
+        report = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ReportError(f"{path}: not JSON ({type(e).__name__}: {str(e)[:80]}); {hint}") from None
+    try:
+        ok = (isinstance(report["artifacts"], list) and all(isinstance(r, dict) for r in report["artifacts"])
+              and isinstance(report["profile"]["name"], str)
+              and 0 < float(report["profile"]["accuracy"]["ci_level"]) < 100)  # percent: 95 or 98
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ReportError(f"{path}: not a profile report (it needs artifacts [...] and profile.accuracy.ci_level); "
+                           f"{hint}")
+    return report
+
+
 def release(report_path: Path, out_dir: Path | None, name: str | None = None, which: str | None = None,
             crop: dict[str, Any] | None = None) -> Path:
     """Bundle the chosen artifact into ``out_dir`` (None: ``models/release/<name or the artifact's name>``)."""
     from export.bundle import write_bundle
 
-    report = json.loads(report_path.read_text())
+    report = read_report(report_path)
     if report.get("embedded_default"):
         raise ReleaseError(f"{report_path}: measured on the embedded default (drawn faces), not FER2013; rerun "
                            f"`nox -s profile -- --data DIR` before releasing")
@@ -114,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         out = release(report, Path(args.out) if args.out else None, args.name, args.artifact, crop)
         if args.current:
             point_current(out)
+    except ReportError as e:
+        log.error("release: %s", e)
+        return 2
     except ReleaseError as e:
         log.error("release: %s", e)
         return 1

@@ -37,6 +37,8 @@ Exit status: 0 done (the new state is printed as JSON), 1 the ship or rollback f
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import json
 import logging
 import os
@@ -44,12 +46,13 @@ import re
 import secrets
 import shlex
 import shutil
+import threading
 import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import ferry_robot
 from ferry.config import setup_logging
@@ -101,22 +104,34 @@ flip() {  # flip current to releases/$1, previous to the old current (previous f
     fi
     ln -sfn "$new" .current.new && mv -Tf .current.new current
 }
-if [ "$cmd" = prepare ]; then  # prepare ROOT STAGING_NAME CREATE(0|1)
+if [ "$cmd" = hold ]; then  # hold ROOT CREATE(0|1) WAIT_S
     if [ ! -d "$root" ]; then
         [ -e "$root" ] && bad "$root exists and is not a folder"
-        [ "$4" = 1 ] || bad "$root does not exist; check the path, or pass --create to make it"
+        [ "$3" = x ] && die "$root does not exist (nothing shipped there yet)"
+        [ "$3" = 1 ] || bad "$root does not exist; check the path, or pass --create to make it"
         mkdir -p "$root"
         echo "created=$root"
     fi
     mkdir -p "$root/releases" "$root/.staging"
 fi
 if ! cd "$root" 2>/dev/null; then
-    [ "$cmd" = status ] && exit 0
+    [ "$cmd" = status ] && bad "$root does not exist (nothing was shipped there; check the path)"
     die "$root does not exist (nothing shipped there yet)"
 fi
 case "$cmd" in
-prepare)
+hold)  # hold ROOT CREATE(0|1) WAIT_S: one ship at a time changes a DEST. This shell holds DEST/.ship.lock (flock)
+    # until the ship closes its stdin (or dies: the lock goes with this shell), and meanwhile every other command
+    # of that ship runs; so the staging folders left here are those of killed ships, and are removed.
+    if command -v flock >/dev/null 2>&1; then
+        exec 9>>.ship.lock
+        flock -w "$4" 9 || die "another ship at $root holds its lock (waited $4 s); try again when it is done"
+    fi
     for d in .staging/* .staging/.[!.]*; do [ -e "$d" ] && rm -rf -- "$d"; done  # stale uploads of killed ships
+    echo locked=1
+    cat >/dev/null 9>&-
+    exit 0
+    ;;
+prepare)
     mkdir -- ".staging/$3"
     ;;
 discard)  # discard ROOT STAGING_NAME (after a failed upload)
@@ -217,6 +232,7 @@ class ShipConfig:
     bwlimit_kbits: int | None = None  # scp -l (Kbit/s), for a robot on Wi-Fi
     connect_timeout_s: int = 10
     timeout_s: float = 600.0
+    lock_wait_s: float = 60.0  # how long a ship waits for another ship to the same DEST to finish
     remote_python: str = "python3"  # the robot's Python with ferry_robot (a command line, e.g. "env PYTHONPATH=...
     #                                 python3"); runs the runtime's bundle reader there. A local DEST uses this Python.
 
@@ -289,16 +305,74 @@ def _remote(target: Target, cfg: ShipConfig, *args: str) -> dict[str, Any]:
     return state
 
 
+@contextlib.contextmanager
+def _holding(target: Target, cfg: ShipConfig, create: bool | None) -> Iterator[dict[str, Any]]:
+    """Hold ``target``'s ship lock for the block: one ship (or rollback) at a time changes a DEST, so two never
+    delete each other's staging nor interleave their flips. A process on the target holds the lock until the
+    block ends and closes its stdin; if this ship dies, that process (and so the lock) goes with it. ``create``:
+    make a missing DEST (True), refuse it as bad input (False), or as "nothing shipped there" (None)."""
+    args = ["hold", target.path, {True: "1", False: "0", None: "x"}[create], str(int(cfg.lock_wait_s))]
+    if target.host is None:
+        here = str(Path(ferry_robot.__file__).resolve().parents[1])
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
+        cmd = ["sh", "-c", REMOTE_SH, "ferry-ship", *args]
+    else:
+        env = None
+        remote = "sh -c " + shlex.quote(REMOTE_SH) + " ferry-ship " + " ".join(shlex.quote(a) for a in args)
+        cmd = ["ssh", *cfg.ssh_opts(), "--", target.host, remote]
+    try:
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, env=env)
+    except FileNotFoundError:
+        raise ShipError(f"{cmd[0]} is not installed here (apt-get install openssh-client coreutils)") from None
+    state: dict[str, Any] = {}
+    line = ""
+    try:
+        timer = threading.Timer(cfg.lock_wait_s + cfg.timeout_s, proc.kill)
+        timer.start()
+        try:
+            for line in proc.stdout:  # type: ignore[union-attr]
+                if line.strip() == "created=" + target.path:
+                    state["created"] = True
+                if line.strip() == "locked=1":
+                    break
+        finally:
+            timer.cancel()
+        if proc.poll() is not None or not line.strip() == "locked=1":
+            proc.wait()
+            err = _one_line(proc.stderr.read())  # type: ignore[union-attr]
+            if proc.returncode == 4:
+                raise ShipInputError(err)
+            raise ShipError(f"{target}: could not take its ship lock: {err}")
+        yield state
+    finally:
+        if proc.poll() is None:
+            try:
+                proc.stdin.close()  # type: ignore[union-attr]
+                proc.wait(timeout=cfg.timeout_s)
+            except (OSError, subprocess.TimeoutExpired):
+                proc.kill()
+                proc.wait()
+        for f in (proc.stdout, proc.stderr):
+            if f is not None:
+                f.close()
+
+
 def _upload(target: Target, cfg: ShipConfig, files: list[Path], staging: str) -> None:
     """Copy ``files`` into ``ROOT/.staging/<staging>/`` on the target; a failed copy removes that folder."""
     if target.host is None:
         dst = Path(target.path) / ".staging" / staging
+        f = None
         try:
             for f in files:
                 shutil.copyfile(f, dst / f.name)
         except OSError as e:
             shutil.rmtree(dst, ignore_errors=True)
-            raise ShipError(f"{target}: upload failed ({e.strerror or e}: {e.filename}); staged files removed, "
+            # name the side that failed: a full or read-only robot disk is the destination's problem, not the bundle's
+            side = (f"reading {e.filename}" if f is not None and e.filename and Path(e.filename) == Path(f)
+                    and e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS) else f"writing {dst / f.name}"
+                    if f is not None else f"into {dst}")
+            raise ShipError(f"{target}: upload failed {side} ({e.strerror or e}); staged files removed, "
                             f"the current release is unchanged") from None
         return
     cmd = ["scp", "-q", *cfg.ssh_opts(), *(["-l", str(cfg.bwlimit_kbits)] if cfg.bwlimit_kbits else []), "--",
@@ -330,9 +404,11 @@ def install_runtime(target: Target, wheel: Path, cfg: ShipConfig, create: bool =
     if not (wheel.is_file() and wheel.name.startswith("ferry_robot-") and wheel.suffix == ".whl"):
         raise ShipInputError(f"--runtime {wheel}: not a ferry_robot-*.whl file; build it with `nox -s wheel`")
     staging = f"runtime.{secrets.token_hex(4)}"
-    _remote(target, cfg, "prepare", target.path, staging, "1" if create else "0")
-    _upload(target, cfg, [wheel], staging)
-    state = _remote(target, cfg, "runtime", target.path, staging, wheel.name, sha256_file(wheel), *_reader(target, cfg))
+    with _holding(target, cfg, create):
+        _remote(target, cfg, "prepare", target.path, staging)
+        _upload(target, cfg, [wheel], staging)
+        state = _remote(target, cfg, "runtime", target.path, staging, wheel.name, sha256_file(wheel),
+                        *_reader(target, cfg))
     log.info("ship: runtime %s installed at %s/runtime/lib", state.get("runtime"), target)
     return str(state.get("runtime"))
 
@@ -364,11 +440,12 @@ def ship(bundle_dir: str | Path, dest: str, cfg: ShipConfig = ShipConfig(), *, c
         sums_file = Path(td) / SUMS
         sums_file.write_text("".join(f"{h}  {n}\n" for n, h in sums.items()))
         log.info("ship: %s -> %s (release %s)", root, target, rid)
-        prepared = _remote(target, cfg, "prepare", target.path, staging, "1" if create else "0")
-        if prepared.get("created"):
-            log.info("ship: created %s (--create)", target)
-        _upload(target, cfg, files + [sums_file], staging)
-        state = _remote(target, cfg, "commit", target.path, rid, staging, *_reader(target, cfg))
+        with _holding(target, cfg, create) as prepared:
+            if prepared.get("created"):
+                log.info("ship: created %s (--create)", target)
+            _remote(target, cfg, "prepare", target.path, staging)
+            _upload(target, cfg, files + [sums_file], staging)
+            state = _remote(target, cfg, "commit", target.path, rid, staging, *_reader(target, cfg))
     state["release"] = rid
     state["dest"] = str(target)
     if prepared.get("created"):
@@ -381,7 +458,8 @@ def rollback(dest: str, cfg: ShipConfig = ShipConfig()) -> dict[str, Any]:
     """Make the previous release current again, after checking its checksums and loading it with the robot's
     reader; a release that fails either is refused and ``current`` is left as it is."""
     target = Target.parse(dest)
-    state = _remote(target, cfg, "rollback", target.path, *_reader(target, cfg))
+    with _holding(target, cfg, None):
+        state = _remote(target, cfg, "rollback", target.path, *_reader(target, cfg))
     state["dest"] = str(target)
     log.info("ship: rolled back %s: current -> %s (previous %s)", target, state.get("current"), state.get("previous"))
     return state

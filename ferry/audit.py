@@ -148,16 +148,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="reports/audit", help="folder for audit.md and audit.json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    from ferry.data import resolve_data_dir
+    from ferry.data import DataError, resolve_data_dir
 
-    root = resolve_data_dir(args.data)
-    if root is None:
-        ap.error("no dataset: pass --data DIR or set FER2013_DIR (e.g. FER2013_DIR=../shared/data/fer2013)")
-    data = load(root)
-    r = audit(data, root if root.is_dir() else None)
     out = Path(args.out)
-    write_json_atomic(out / "audit.json", r)
-    write_bytes_atomic(out / "audit.md", to_markdown(r).encode())
+    try:
+        root = resolve_data_dir(args.data)
+        if root is None:
+            raise DataError("no dataset: pass --data DIR or set FER2013_DIR (e.g. FER2013_DIR=../shared/data/fer2013)")
+        if out.exists() and not out.is_dir():
+            raise DataError(f"--out {out} is a file; give a folder for audit.md and audit.json")
+        data = load(root)
+    except DataError as e:
+        log.error("audit: %s", e)
+        return 2
+    r = audit(data, root if root.is_dir() else None)
+    try:
+        write_json_atomic(out / "audit.json", r)
+        write_bytes_atomic(out / "audit.md", to_markdown(r).encode())
+    except OSError as e:
+        log.error("audit: cannot write the report into %s (%s)", out, e.strerror or e)
+        return 1
     pd = r["pixel_duplicates"]
     log.info("audit: %d images, %d duplicate groups (%d files), %d conflicting, %d cross-split, %d blank -> %s",
              r["images"], pd["groups"], pd["files"], pd["conflicting_label_groups"], pd["cross_split_groups"],

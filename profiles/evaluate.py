@@ -176,24 +176,48 @@ class ProbCache:
     def probs(self, pred: Predictor, crops: Sequence[np.ndarray] | np.ndarray, tta: str,
               desc: str | None = None) -> np.ndarray:
         """``pred``'s (N, K) probabilities under ``tta``: from disk when cached, else computed and stored."""
+        import hashlib
+
         where = self.path(pred, crops, tta)
-        if where is not None and where.exists():
-            try:
-                got = np.load(where)
-                if got.shape == (len(crops), len(pred.labels)):
-                    return got
-            except (OSError, ValueError):
-                pass
-            log.warning("evaluate: ignoring a damaged probability cache entry %s", where)
+        if where is not None and (where.exists() or where.is_symlink()):
+            got = self._read(where, (len(crops), len(pred.labels)))
+            if got is not None:
+                return got
+            log.warning("evaluate: ignoring a damaged or altered probability cache entry %s (recomputed)", where)
         s = predict(pred, crops, tta, desc=desc)
         out = (np.exp(log_softmax(s)) if getattr(pred, "output_kind", "logits") == "logits" else s).astype(np.float32)
         if where is not None:
-            from ferry.io import atomic_path
+            import io
 
-            where.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(where) as tmp, open(tmp, "wb") as f:
-                np.save(f, out)
+            from ferry.io import write_bytes_atomic
+
+            buf = io.BytesIO()
+            np.save(buf, out)
+            data = buf.getvalue()
+            write_bytes_atomic(where, data)  # the entry first, then its hash: an entry without one is not trusted
+            write_bytes_atomic(where.with_suffix(".sha256"), hashlib.sha256(data).hexdigest().encode())
         return out
+
+    @staticmethod
+    def _read(where: Path, shape: tuple[int, int]) -> np.ndarray | None:
+        """The cached probabilities when the entry is a regular file of the expected size whose content hash matches
+        the one written beside it, and they are finite probabilities; else None."""
+        import hashlib
+        import io
+
+        try:
+            if where.is_symlink() or not where.is_file() or where.stat().st_size > 64 + 4 * shape[0] * shape[1] * 2:
+                return None
+            data = where.read_bytes()
+            if where.with_suffix(".sha256").read_text().strip() != hashlib.sha256(data).hexdigest():
+                return None
+            got = np.load(io.BytesIO(data), allow_pickle=False)
+        except (OSError, ValueError, UnicodeDecodeError):
+            return None
+        if got.shape != shape or got.dtype != np.float32 or not np.isfinite(got).all() or (got < 0).any() or \
+                not np.allclose(got.sum(1), 1.0, atol=1e-3):
+            return None
+        return got
 
 
 def _per_member(tta: str | Sequence[str], m: int) -> list[str]:

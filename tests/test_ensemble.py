@@ -143,6 +143,23 @@ def test_prob_cache_reuses_members_and_keys_on_model_tta_and_faces(tmp_path: Pat
     where.write_bytes(b"not a numpy file")
     np.testing.assert_array_equal(evaluate.member_probs([pb], faces, "flip", cache=cache)[0], first[1])
     assert calls[-1] == "flip" and np.load(where).shape == (5, 7)
+    # a tampered entry (a valid .npy that says "one label for every face") is caught by its content hash
+    n_calls = len(calls)
+    forged = np.zeros((5, 7), np.float32)
+    forged[:, 3] = 1.0
+    np.save(where, forged)
+    np.testing.assert_array_equal(evaluate.member_probs([pb], faces, "flip", cache=cache)[0], first[1])
+    assert len(calls) == n_calls + 1
+    # ... and so is one whose hash was forged too but whose rows are not probabilities
+    import hashlib
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.full((5, 7), np.nan, np.float32))
+    where.write_bytes(buf.getvalue())
+    where.with_suffix(".sha256").write_text(hashlib.sha256(buf.getvalue()).hexdigest())
+    np.testing.assert_array_equal(evaluate.member_probs([pb], faces, "flip", cache=cache)[0], first[1])
+    assert len(calls) == n_calls + 2
     with pytest.raises(evaluate.EvaluateError, match="2 member TTA modes for 1 members"):
         evaluate.member_probs([pa], faces, ["flip", "none"])
     # one model through the cache scores its log-probabilities: the same predictions as its logits

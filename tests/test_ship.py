@@ -200,7 +200,43 @@ def test_missing_destination_needs_create(tmp_path, two_bundles):
     assert "created" not in ship(b1, str(dest))  # an existing folder is used as it is
 
 
-def test_local_upload_oserror_is_one_line_and_leaves_no_staging(tmp_path, two_bundles, monkeypatch):
+def test_one_ship_at_a_time_per_dest(tmp_path, two_bundles):
+    """While a ship holds DEST's lock, another ship waits for it, then gives up with one line and touches nothing:
+    it neither deletes the first ship's staging folder nor moves current."""
+    b1, b2 = two_bundles
+    dest = tmp_path / "robot"
+    ship(b1, str(dest), create=True)
+    target = shipmod.Target.parse(str(dest))
+    with shipmod._holding(target, ShipConfig(), False):
+        (dest / ".staging" / "live.1234").mkdir()  # the holder's upload in progress
+        t0 = time.time()
+        with pytest.raises(ShipError, match=r"another ship at .* holds its lock \(waited 1 s\)"):
+            ship(b2, str(dest), ShipConfig(lock_wait_s=1))
+        assert time.time() - t0 >= 0.9
+        with pytest.raises(ShipError, match="holds its lock"):
+            rollback(str(dest), ShipConfig(lock_wait_s=1))
+        assert (dest / ".staging" / "live.1234").is_dir() and current_name(dest) == "fer-one"
+        assert status(str(dest))["current"] == links(dest)[0]  # reading the state needs no lock
+    # the holder is gone (its lock with it): the next ship runs, and clears the staging it left
+    ship(b2, str(dest))
+    assert current_name(dest) == "fer-two" and not any((dest / ".staging").iterdir())
+
+
+def test_a_killed_lock_holder_leaves_no_stale_lock(tmp_path, two_bundles):
+    b1, b2 = two_bundles
+    dest = tmp_path / "robot"
+    ship(b1, str(dest), create=True)
+    holder = subprocess.Popen(["sh", "-c", shipmod.REMOTE_SH, "ferry-ship", "hold", str(dest), "0", "5"],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked=1"
+    holder.kill()
+    holder.wait()
+    ship(b2, str(dest), ShipConfig(lock_wait_s=5))
+    assert current_name(dest) == "fer-two"
+
+
+@pytest.mark.parametrize("names", ["dst", "src"])  # sendfile's ENOSPC may carry the source's name: still the robot's
+def test_local_upload_oserror_is_one_line_and_leaves_no_staging(tmp_path, two_bundles, monkeypatch, names):
     b1, b2 = two_bundles
     dest = tmp_path / "robot"
     first = ship(b1, str(dest), create=True)
@@ -209,13 +245,15 @@ def test_local_upload_oserror_is_one_line_and_leaves_no_staging(tmp_path, two_bu
 
     def disk_full(src, dst, *a, **kw):
         if copied:  # the first file lands, the second hits a full disk
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst if names == "dst" else src))
         copied.append(dst)
         return real_copy(src, dst, *a, **kw)
 
     monkeypatch.setattr(shipmod.shutil, "copyfile", disk_full)
-    with pytest.raises(ShipError, match="upload failed \\(No space left on device") as e:
+    with pytest.raises(ShipError, match=f"upload failed writing {dest}/.staging/.*"
+                                        "\\(No space left on device") as e:
         ship(b2, str(dest))
+    assert str(b2) not in str(e.value)  # the bundle is fine: the message does not blame it
     assert "\n" not in str(e.value) and "current release is unchanged" in str(e.value)
     assert copied and not any((dest / ".staging").iterdir())  # the half upload is gone
     assert links(dest) == (f"releases/{first['release']}", None)
@@ -314,7 +352,7 @@ def _cli_cases():
         ("rollback, nothing there", ["--to", "{missing}", "--rollback"], 1, "nothing shipped there yet"),
         ("rollback, no previous", ["--to", "{shipped1}", "--rollback"], 1, "no previous release"),
         ("rollback, corrupted previous", ["--to", "{shipped2}", "--rollback"], 1, "fails its checksums"),
-        ("status of nothing", ["--to", "{missing}", "--status"], 0, ""),
+        ("status of nothing", ["--to", "{missing}", "--status"], 2, "nothing was shipped there; check the path"),
         ("first ship with --create", ["--to", "{missing}", "--bundle", "{b1}", "--create"], 0, "created"),
     ]
 
@@ -359,8 +397,8 @@ def test_cli_bad_inputs(tmp_path, cli_world, caplog, capsys, name, argv, code, f
 # ------------------------------------------------------------------------ stand-in ssh/scp (the remote code path)
 FAKE_SSH = r"""#!/bin/sh
 # stand-in for ssh: [options] -- HOST COMMAND -> runs COMMAND here (stdin passed through), as sshd would
-printf '%s
-' "$*" >> "$FAKE_SSH_LOG"
+# one log line per call, whatever newlines the remote command holds
+{ printf '%s' "$*" | tr '\n' ' '; echo; } >> "$FAKE_SSH_LOG"
 while [ $# -gt 0 ]; do case "$1" in --) shift; break ;; -o|-F|-l) shift 2 ;; -*) shift ;; *) break ;; esac; done
 shift  # HOST
 exec sh -c "$*"
