@@ -203,7 +203,9 @@ def count_macs(model: nn.Module, input_shape: tuple[int, ...]) -> int:
     model.eval()
     try:
         with torch.no_grad():
-            model(torch.zeros(1, *input_shape[1:]) if len(input_shape) == 4 else torch.zeros(input_shape))
+            device = next(model.parameters(), torch.empty(0)).device
+            model(torch.zeros(1, *input_shape[1:], device=device) if len(input_shape) == 4
+                  else torch.zeros(input_shape, device=device))
     finally:
         for h in hooks:
             h.remove()

@@ -35,6 +35,10 @@ class AugConfig:
     erase_p: float = 0.25  # probability of random erasing
     erase_area: tuple[float, float] = (0.02, 0.12)  # erased fraction of the area
     enabled: bool = True
+    # Crop training (issue 20): crop > 0 takes each face as a random crop of crop x the side (anywhere inside the
+    # face), resized back to the model's size, in place of the shift and zoom above: the training twin of ten-crop
+    # testing (ferry_robot.tta.TENCROP_FRACTION = 0.9). Khaireddin & Chen train on 40 of 48 px (0.833).
+    crop: float = 0.0
     # The robot's framing (issue 19): with probability framing_p a face's scale and shift are one YuNet box-to-crop
     # sample from ``framing`` (a JSON written by benchmarks/bench_framing.py: ``samples_k_dx_dy``) as SCALE = 1/k,
     # TX = -dx, TY = -dy, jittered by ±framing_jitter; otherwise they are uniform as above. framing_sha256 pins the
@@ -56,6 +60,8 @@ class AugConfig:
             errs.append(f"erase_area must satisfy 0 < lo <= hi < 1, got {self.erase_area}")
         if self.zoom >= 1:
             errs.append(f"zoom must be < 1, got {self.zoom}")
+        if not (math.isfinite(self.crop) and (self.crop == 0 or 0.5 <= self.crop < 1)):
+            errs.append(f"crop must be 0 (off) or a fraction of the side in [0.5, 1), got {self.crop}")
         if not (math.isfinite(self.framing_p) and 0 <= self.framing_p <= 1):
             errs.append(f"framing_p must be in [0, 1], got {self.framing_p}")
         if not (math.isfinite(self.framing_jitter) and 0 <= self.framing_jitter <= 0.2):
@@ -75,6 +81,8 @@ class AugConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
+        if not self.crop:  # likewise for crop training
+            d.pop("crop")
         if not self.framing:  # records and cache keys from before the framing fields stay as they were
             for k in ("framing", "framing_p", "framing_jitter", "framing_sha256"):
                 d.pop(k)
@@ -130,6 +138,10 @@ def sample_params(n: int, cfg: AugConfig, gen: torch.Generator) -> torch.Tensor:
     p[:, TX] = (u[:, TX] * 2 - 1) * cfg.shift
     p[:, TY] = (u[:, TY] * 2 - 1) * cfg.shift
     p[:, SCALE] = 1 + (u[:, SCALE] * 2 - 1) * cfg.zoom
+    if cfg.crop:  # a crop of side c centred within +-(1 - c) / 2 of the face's centre, from the same uniforms
+        p[:, TX] = (u[:, TX] * 2 - 1) * (1 - cfg.crop) / 2
+        p[:, TY] = (u[:, TY] * 2 - 1) * (1 - cfg.crop) / 2
+        p[:, SCALE] = 1.0 / cfg.crop
     p[:, FLIP] = (u[:, FLIP] < 0.5).float() if cfg.flip else 0.0
     p[:, BRIGHT] = (u[:, BRIGHT] * 2 - 1) * cfg.brightness * 255.0
     p[:, CONTRAST] = 1 + (u[:, CONTRAST] * 2 - 1) * cfg.contrast

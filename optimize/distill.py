@@ -131,7 +131,8 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
         t0 = time.time()
         trainer.init_distributed()  # under torchrun the ranks shard the cache's faces
         cache = LogitCache.build(signal, source.train_x, cfg.aug, cfg.loop.seed, cfg.cache_epochs or cfg.loop.epochs,
-                                 default_cache_dir(cfg), cfg.cache_runner, cfg.loop.bf16, cfg.loop.threads)
+                                 default_cache_dir(cfg), cfg.cache_runner, cfg.loop.bf16, cfg.loop.threads,
+                                 str(trainer.resolve_device(cfg.loop.device)))
         t_cache = time.time() - t0
         cache_info = cache.describe()
         loss_fn, params_fn = cache.loss_fn(cfg.temperature, cfg.alpha), cache.params

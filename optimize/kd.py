@@ -62,6 +62,7 @@ def kd_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor, labels: 
             temperature: float = 4.0, alpha: float = 0.9) -> torch.Tensor:
     """alpha · T² · KL(softmax(t/T) ‖ softmax(s/T)) + (1 − alpha) · CE(s, y)   (Hinton et al., 2015)."""
     t = temperature
+    teacher_logits = teacher_logits.to(student_logits.device)  # the cache lives on the CPU; the student may not
     soft = F.kl_div(F.log_softmax(student_logits / t, dim=1), F.log_softmax(teacher_logits / t, dim=1),
                     reduction="batchmean", log_target=True) * (t * t)
     hard = F.cross_entropy(student_logits, labels)
@@ -139,15 +140,16 @@ class _Runner:
     """One member on augmented faces: resize the source faces to its size, augment, TTA views, mean logits."""
 
     def __init__(self, member: Artifact, tta: str, runner: str = "torch", bf16: bool = False,
-                 work_dir: Path | None = None, threads: int = 0):
+                 work_dir: Path | None = None, threads: int = 0, device: str = "cpu"):
         self.model, card = checkpoint.load_model(member.path)
         self.pre = Preprocess.from_dict(card["preprocessing"])
         self.tta, self.runner, self.bf16 = tta, runner, bf16
+        self.device = torch.device(device)
         self.session = None
         if runner == "onnx":
             self.session = _onnx_session(self.model, self.pre, member, work_dir, threads)
         elif runner == "torch":
-            self.model = self.model.to(memory_format=torch.channels_last)
+            self.model = self.model.to(device=self.device, memory_format=torch.channels_last)
 
     def views(self, pixels: torch.Tensor) -> torch.Tensor:
         """Augmented float pixels (N, 1, h, w) -> the TTA views stacked view-major (V*N, 1, h, w)."""
@@ -168,8 +170,8 @@ class _Runner:
             if self.session is not None:
                 y = torch.from_numpy(self.session.run(None, {"input": np.ascontiguousarray(x.numpy())})[0])
             else:
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-                    y = self.model(x).float()
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+                    y = self.model(x.to(self.device)).float().cpu()
             out.append(torch.from_numpy(tta_mod.merge(y.numpy(), n_views)))
         return torch.cat(out) if out else torch.zeros((0, 7))
 
@@ -237,10 +239,12 @@ class MemberLogits:
 
     @staticmethod
     def describe(member: Artifact, tta: str, src_hash: str, n: int, aug: augment.AugConfig, seed: int,
-                 runner: str, bf16: bool) -> dict[str, Any]:
+                 runner: str, bf16: bool, device: str = "cpu") -> dict[str, Any]:
+        name = runner + ("-bf16" if bf16 and runner == "torch" else "-fp32")
+        if runner == "torch" and torch.device(device).type != "cpu":
+            name += "@" + torch.device(device).type  # GPU logits are not bit-equal to the CPU's: their own files
         meta = {"format": FORMAT, "member": member.sha256, "name": member.name, "tta": tta, "source_hash": src_hash,
-                "n": n, "aug": aug.to_dict(), "seed": seed, "runner": runner + ("-bf16" if bf16 and runner == "torch"
-                                                                                 else "-fp32")}
+                "n": n, "aug": aug.to_dict(), "seed": seed, "runner": name}
         return json.loads(json.dumps(meta))
 
     @classmethod
@@ -333,7 +337,8 @@ class LogitCache:
 
     @classmethod
     def build(cls, signal: TeacherSignal, source: np.ndarray, aug: augment.AugConfig, seed: int, epochs: int,
-              cache_dir: Path, runner: str = "torch", bf16: bool = False, threads: int = 0) -> "LogitCache":
+              cache_dir: Path, runner: str = "torch", bf16: bool = False, threads: int = 0,
+              device: str = "cpu") -> "LogitCache":
         """Open the cache for ``signal`` on the source faces, computing the missing (member, epoch) files."""
         if runner not in RUNNERS:
             raise TeacherError(f"cache runner must be one of {list(RUNNERS)}, got {runner!r}")
@@ -341,7 +346,7 @@ class LogitCache:
             raise TeacherError(f"cache epochs must be >= 1, got {epochs}")
         src_hash = source_hash(source)
         members = [MemberLogits.open(cache_dir, MemberLogits.describe(m, t, src_hash, len(source), aug, seed, runner,
-                                                                      bf16))
+                                                                      bf16, device))
                    for m, t in zip(signal.members, signal.tta)]
         cache = cls(signal, members, len(source), aug, seed, epochs)
         pairs = [(i, e) for e in range(epochs) for i in range(len(members))]
@@ -356,7 +361,7 @@ class LogitCache:
             for i, e in tqdm(todo, desc="cache teacher logits", unit="member-epoch", disable=trainer._rank() != 0):
                 if i not in runs:
                     runs[i] = _Runner(signal.members[i], signal.tta[i], runner, bf16, Path(cache_dir) / "onnx",
-                                      threads)
+                                      threads, device)
                 members[i].compute(e, runs[i], source, rows[e])
             log.info("kd: cached %d member-epoch(s) of teacher logits for %d faces in %.0f s (%s) -> %s", len(todo),
                      len(source), time.time() - t0, members[0].meta["runner"], Path(cache_dir) / "members")

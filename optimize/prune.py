@@ -207,7 +207,8 @@ def _logit_cache(teacher: Artifact | Any, source: Prepared, cfg: PruneConfig) ->
     cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir() / "logits"
     return LogitCache.build(signal, source.train_x, cfg.aug, cfg.loop.seed,
                             cfg.cache_epochs or cfg.steps * cfg.recovery_epochs, cache_dir,
-                            cfg.cache_runner, cfg.loop.bf16, cfg.loop.threads)
+                            cfg.cache_runner, cfg.loop.bf16, cfg.loop.threads,
+                            str(trainer.resolve_device(cfg.loop.device)))
 
 
 class _Shifted:

@@ -39,22 +39,48 @@ LossFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor],
 ParamsFn = Callable[[int], torch.Tensor]  # epoch -> (N, N_PARAMS) augmentation rows for the whole train set
 
 
+DEVICES = ("auto", "cpu", "cuda")
+OPTIMIZERS = ("adam", "adamw", "sgd")
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """The torch device a ``loop.device`` names: "auto" is CUDA when this torch sees a GPU, else the CPU; under
+    torchrun each rank takes the GPU of its LOCAL_RANK. Asking for "cuda" without one is an error, not a fallback."""
+    if name not in DEVICES:
+        raise ValueError(f"device must be one of {list(DEVICES)}, got {name!r}")
+    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise ValueError("loop.device = 'cuda', but this torch sees no CUDA GPU (torch.cuda.is_available() is "
+                         "False); use device = 'auto' or 'cpu'")
+    return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     epochs: int = 30
     batch_size: int = 128
-    optimizer: str = "adamw"  # "adam" (the paper) | "adamw"
+    optimizer: str = "adamw"  # "adam" (the paper) | "adamw" | "sgd" (with Nesterov momentum)
     lr: float = 2e-3
     weight_decay: float = 5e-4
+    momentum: float = 0.9  # SGD only (Nesterov)
     schedule: str = "cosine"  # "cosine" (with linear warm-up) | "plateau" (ReduceLROnPlateau, the paper)
     warmup_epochs: float = 1.0
     plateau_factor: float = 0.5
     plateau_patience: int = 3
     patience: int = 10  # early stopping: epochs without a better validation accuracy
     label_smoothing: float = 0.0
+    # Batch mixing (issue 20): with probability mix_p a batch is mixed with a shuffled copy of itself, by mixup
+    # (pixels blended with weight lam ~ Beta(mixup_alpha, mixup_alpha)) or CutMix (a box of area 1 - lam pasted,
+    # lam ~ Beta(cutmix_alpha, cutmix_alpha) and then the box's exact area), one of the two per batch when both are
+    # on. The loss is lam * loss(y) + (1 - lam) * loss(y[perm]); 0 turns each off.
+    mixup_alpha: float = 0.0
+    cutmix_alpha: float = 0.0
+    mix_p: float = 1.0
     bf16: bool = False  # autocast to bfloat16 on CPU (2.4-2.7x faster with AMX-BF16; slower without bf16 units)
     threads: int = 0  # torch intra-op threads; 0 = leave torch's default
     seed: int = 0
+    device: str = "auto"  # "auto" (CUDA when torch.cuda.is_available(), else the CPU) | "cpu" | "cuda"
 
     def __post_init__(self) -> None:
         errs = []
@@ -62,14 +88,23 @@ class LoopConfig:
             errs.append(f"epochs must be >= 1, got {self.epochs}")
         if self.batch_size < 1:
             errs.append(f"batch_size must be >= 1, got {self.batch_size}")
-        if self.optimizer not in ("adam", "adamw"):
-            errs.append(f"optimizer must be 'adam' or 'adamw', got {self.optimizer!r}")
+        if self.optimizer not in OPTIMIZERS:
+            errs.append(f"optimizer must be one of {list(OPTIMIZERS)}, got {self.optimizer!r}")
         if self.schedule not in ("cosine", "plateau"):
             errs.append(f"schedule must be 'cosine' or 'plateau', got {self.schedule!r}")
         if not self.lr > 0:
             errs.append(f"lr must be > 0, got {self.lr}")
+        if not (math.isfinite(self.momentum) and 0 <= self.momentum < 1):
+            errs.append(f"momentum must be in [0, 1), got {self.momentum}")
+        for k in ("mixup_alpha", "cutmix_alpha"):
+            if not (math.isfinite(getattr(self, k)) and 0 <= getattr(self, k) <= 10):
+                errs.append(f"{k} must be in [0, 10] (0 = off), got {getattr(self, k)}")
+        if not (math.isfinite(self.mix_p) and 0 <= self.mix_p <= 1):
+            errs.append(f"mix_p must be in [0, 1], got {self.mix_p}")
         if not 0 <= self.label_smoothing < 1:
             errs.append(f"label_smoothing must be in [0, 1), got {self.label_smoothing}")
+        if self.device not in DEVICES:
+            errs.append(f"device must be one of {list(DEVICES)}, got {self.device!r}")
         if errs:
             raise ValueError("LoopConfig: " + "; ".join(errs))
 
@@ -86,14 +121,24 @@ class TrainState:
 
 
 # How a run executes, not what it computes: a run may resume on another machine with other values of these.
-EXECUTION_KEYS = ("bf16", "threads")
+EXECUTION_KEYS = ("bf16", "threads", "device")
+
+
+def _inert(loop: dict[str, Any], key: str) -> bool:
+    """A loop setting that changes nothing in this run (SGD's momentum under Adam, mixing settings with mixing
+    off): left out of the fingerprint, so runs started before the setting existed still resume."""
+    if key == "momentum":
+        return loop.get("optimizer") != "sgd"
+    if key in ("mixup_alpha", "cutmix_alpha", "mix_p"):
+        return not (loop.get("mix_p", 1.0) > 0 and (loop.get("mixup_alpha", 0) > 0 or loop.get("cutmix_alpha", 0) > 0))
+    return False
 
 
 def _semantic(fingerprint: Any) -> Any:
     """The fingerprint without execution-only settings (any ``loop`` table's EXECUTION_KEYS), so that a run
     started with bf16 on an AMX machine can resume in fp32 on an AVX2 one."""
     if isinstance(fingerprint, dict):
-        return {k: ({kk: _semantic(vv) for kk, vv in v.items() if kk not in EXECUTION_KEYS}
+        return {k: ({kk: _semantic(vv) for kk, vv in v.items() if kk not in EXECUTION_KEYS and not _inert(v, kk)}
                     if k == "loop" and isinstance(v, dict) else _semantic(v)) for k, v in fingerprint.items()}
     if isinstance(fingerprint, list):
         return [_semantic(v) for v in fingerprint]
@@ -108,10 +153,10 @@ def _world() -> int:
     return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
-def init_distributed() -> None:
-    """Join the process group when launched by torchrun (gloo: CPU)."""
+def init_distributed(device: torch.device | None = None) -> None:
+    """Join the process group when launched by torchrun: nccl when training on GPUs, gloo on CPUs."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-        dist.init_process_group("gloo")
+        dist.init_process_group("nccl" if device is not None and device.type == "cuda" else "gloo")
 
 
 def to_input(pixels: torch.Tensor, pre: Preprocess) -> torch.Tensor:
@@ -128,11 +173,48 @@ def predict_logits(model: nn.Module, images: np.ndarray, pre: Preprocess, batch_
                    progress: bool = False, desc: str = "eval") -> np.ndarray:
     """Logits for uint8 images already at the contract's size, through the numpy contract (no augmentation)."""
     model.eval()
+    device = next(model.parameters(), torch.empty(0)).device  # where the model is (the CPU unless fit moved it)
     out = []
     for i in tqdm(range(0, len(images), batch_size), desc=desc, disable=not progress, leave=False, unit="batch"):
-        x = torch.from_numpy(pre.normalize(images[i:i + batch_size]))
-        out.append(model(x.contiguous(memory_format=torch.channels_last)).float())
+        x = torch.from_numpy(pre.normalize(images[i:i + batch_size])).to(device)
+        out.append(model(x.contiguous(memory_format=torch.channels_last)).float().cpu())
     return torch.cat(out).numpy() if out else np.zeros((0, 7), np.float32)
+
+
+def make_optimizer(groups: list[dict[str, Any]], cfg: LoopConfig) -> torch.optim.Optimizer:
+    """The optimizer a ``loop.optimizer`` names, over parameter groups that carry their own weight decay."""
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(groups, lr=cfg.lr, momentum=cfg.momentum, nesterov=cfg.momentum > 0)
+    return (torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam)(groups, lr=cfg.lr)
+
+
+def mixing_on(cfg: LoopConfig) -> bool:
+    return cfg.mix_p > 0 and (cfg.mixup_alpha > 0 or cfg.cutmix_alpha > 0)
+
+
+def mix_batch(x: torch.Tensor, cfg: LoopConfig, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Mixup or CutMix of a batch of model inputs (N, C, H, W) with a permutation of itself. Every draw comes from
+    one seed taken from ``gen`` (seeded per epoch), so a resumed run mixes as the uninterrupted one would. Returns
+    (mixed x, perm, lam): the loss is lam * loss(y) + (1 - lam) * loss(y[perm]). Unmixed: (x, identity, 1.0)."""
+    n = x.shape[0]
+    rng = np.random.default_rng(int(torch.randint(0, 2 ** 62, (1,), generator=gen)))
+    if rng.random() >= cfg.mix_p or n < 2:
+        return x, torch.arange(n), 1.0
+    use_cutmix = cfg.cutmix_alpha > 0 and (cfg.mixup_alpha <= 0 or rng.random() < 0.5)
+    alpha = cfg.cutmix_alpha if use_cutmix else cfg.mixup_alpha
+    lam = float(rng.beta(alpha, alpha))
+    perm = torch.from_numpy(rng.permutation(n))
+    partner = x[perm.to(x.device)]
+    if not use_cutmix:
+        return lam * x + (1 - lam) * partner, perm, lam
+    h, w = x.shape[-2:]  # a box of area ~(1 - lam) centred anywhere, clipped to the image; lam = what is left
+    ch, cw = int(round(h * math.sqrt(1 - lam))), int(round(w * math.sqrt(1 - lam)))
+    cy, cx = int(rng.integers(h)), int(rng.integers(w))
+    y0, y1 = max(cy - ch // 2, 0), min(cy - ch // 2 + ch, h)
+    x0, x1 = max(cx - cw // 2, 0), min(cx - cw // 2 + cw, w)
+    out = x.clone()
+    out[..., y0:y1, x0:x1] = partner[..., y0:y1, x0:x1]
+    return out, perm, 1.0 - (y1 - y0) * (x1 - x0) / float(h * w)
 
 
 def _lr_at(cfg: LoopConfig, state: TrainState, step: int, steps_per_epoch: int) -> float:
@@ -321,7 +403,7 @@ def fit(
     error, so a changed recipe never silently continues an old run. ``on_best`` is called (rank 0) whenever the
     validation accuracy improves; the model is left with the *last* epoch's weights.
     """
-    init_distributed()
+    init_distributed(resolve_device(cfg.device))
     work_dir = Path(work_dir)
     if _rank() != 0:  # rank 0 holds the folder's lock for every rank (only it writes there)
         return _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, aug_cfg, work_dir,
@@ -334,6 +416,7 @@ def fit(
 def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, aug_cfg, work_dir, loss_fn,
          params_fn, on_best, fingerprint, desc, max_epochs_this_run) -> TrainState:
     rank, world = _rank(), _world()
+    device = resolve_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -342,12 +425,13 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     torch.manual_seed(cfg.seed)
     torch.set_flush_denormal(True)  # denormals in late-training gradients cost 10x on x86
 
-    model = model.to(memory_format=torch.channels_last)
+    model = model.to(device=device, memory_format=torch.channels_last)
+    if device.type != "cpu":
+        log.info("%s: training on %s (%s)", desc, device, torch.cuda.get_device_name(device))
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-    opt = (torch.optim.AdamW(groups, lr=cfg.lr) if cfg.optimizer == "adamw"
-           else torch.optim.Adam(groups, lr=cfg.lr))
+    opt = make_optimizer(groups, cfg)
     state = TrainState()
     if resume_path.exists() or resume_path.is_symlink():
         meta = read_resume_meta(resume_path)
@@ -362,7 +446,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
                  state.best_acc, state.best_epoch)
     net: nn.Module = model
     if world > 1:
-        net = nn.parallel.DistributedDataParallel(model)
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
     n = len(train_labels)
     images_t = torch.from_numpy(np.ascontiguousarray(train_images))
@@ -381,6 +465,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
         gen = augment.epoch_generator(cfg.seed, epoch)
         order = torch.randperm(n, generator=gen)
         params = params_fn(epoch) if params_fn else augment.sample_params(n, aug_cfg, gen)
+        mix_gen = augment.epoch_generator(cfg.seed + 7_919, epoch) if mixing_on(cfg) else None
         shard = order[rank::world]
         net.train()
         t0, seen, loss_sum, correct = time.time(), 0, 0.0, 0
@@ -393,11 +478,17 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
             lr = _lr_at(cfg, state, state.step, steps_per_epoch)
             for g in opt.param_groups:
                 g["lr"] = lr
-            x = to_input(augment.apply(images_t[idx], params[idx]), pre)
-            y = labels_t[idx]
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            x = to_input(augment.apply(images_t[idx], params[idx]), pre).to(device, non_blocking=True)
+            y = labels_t[idx].to(device, non_blocking=True)
+            lam, perm = 1.0, None
+            if mix_gen is not None:
+                x, perm, lam = mix_batch(x, cfg, mix_gen)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                 logits = net(x)
             loss = loss_fn(logits.float(), y, idx, epoch, params[idx])
+            if lam < 1.0:  # the mixed-in partner's targets (for KD: its teacher logits, an approximation)
+                pd = perm.to(y.device)
+                loss = lam * loss + (1 - lam) * loss_fn(logits.float(), y[pd], idx[perm], epoch, params[idx[perm]])
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"{desc}: loss became {loss.item()} at epoch {epoch + 1} step {i}; "
                                          f"lower lr (now {lr:.2e}) or disable bf16")
@@ -438,4 +529,6 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
             box = [state.__dict__ if rank == 0 else None]
             dist.broadcast_object_list(box, src=0)
             state = TrainState(**box[0])
+    if device.type != "cpu":
+        model.to("cpu")  # callers save, prune and evaluate on the CPU
     return state

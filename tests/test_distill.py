@@ -165,6 +165,22 @@ def test_onnx_runner_matches_torch_within_tolerance(tmp_path: Path) -> None:
     torch.testing.assert_close(onnx.logits(0), torch_.logits(0), rtol=1e-3, atol=1e-4)
 
 
+def test_gpu_teacher_logits_get_their_own_cache_files(tmp_path: Path) -> None:
+    """Logits run on a GPU are not bit-equal to the CPU's, so a cache built there is keyed apart; ONNX Runtime
+    (CPU only) and the CPU torch runner keep the keys they had."""
+    from optimize.kd import MemberLogits
+
+    t = _teacher(tmp_path, "a", 0)
+    aug = augment.AugConfig()
+
+    def name(runner: str, bf16: bool, dev: str) -> str:
+        return MemberLogits.describe(t, "flip", "h", 3, aug, 0, runner, bf16, dev)["runner"]
+
+    assert name("torch", False, "cpu") == "torch-fp32" and name("torch", True, "cpu") == "torch-bf16"
+    assert name("torch", False, "cuda:0") == "torch-fp32@cuda" and name("torch", True, "cuda") == "torch-bf16@cuda"
+    assert name("onnx", False, "cuda") == "onnx-fp32"
+
+
 def test_ensemble_card_is_a_teacher_and_its_members_are_verified(tmp_path: Path) -> None:
     from ferry.io import sha256_file
     from optimize.kd import TeacherError
@@ -178,7 +194,9 @@ def test_ensemble_card_is_a_teacher_and_its_members_are_verified(tmp_path: Path)
     assert TeacherSignal.from_card(card, tta="none").tta == ("none", "none")
     for bad, why in ((dict(weights=[float("nan"), 1]), "finite"), (dict(weights=[-1, 1]), ">= 0"),
                      (dict(weights=[0, 0]), "all be 0"), (dict(tta="fivecrop"), "fivecrop"),
-                     (dict(members=[{"path": "a.safetensors"}] * 2), "sha256")):
+                     (dict(members=[{"path": "a.safetensors"}] * 2), "sha256"),
+                     (dict(members=["a.safetensors", "b.safetensors"]), r"members must be a list of \{path, sha256\}"),
+                     (dict(members=[{"path": "a.safetensors", "sha256": 7}] * 2), "64 hex digits")):
         card.write_text(json.dumps({"kind": "ensemble", "members": members, "weights": [0.7, 0.3], "tta": "flip",
                                     **bad}))
         with pytest.raises(TeacherError, match=why):

@@ -328,7 +328,147 @@ def test_resume_ignores_execution_only_settings(tmp_path: Path) -> None:
                      fingerprint=fp2)
     assert st.epoch == 2 and len(st.history) == 2
     fp3 = {"config": {"loop": {**base, "lr": 1e-3, "bf16": False, "threads": 1}}}  # a real change is refused
-    with pytest.raises(RuntimeError, match="belongs to another run"):
+    with pytest.raises(trainer.ResumeError, match="belongs to another run"):
         trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
                     trainer.LoopConfig(**{**base, "lr": 1e-3}, threads=1), augment.AugConfig(), tmp_path,
                     fingerprint=fp3)
+
+
+# ------------------------------------------------------------------------ device selection (issue 20)
+def test_device_auto_is_the_cpu_without_cuda_and_cuda_is_never_a_silent_fallback(monkeypatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert trainer.resolve_device("auto") == torch.device("cpu") == trainer.resolve_device("cpu")
+    with pytest.raises(ValueError, match="sees no CUDA GPU"):
+        trainer.resolve_device("cuda")
+    with pytest.raises(ValueError, match="device must be one of"):
+        trainer.LoopConfig(device="tpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setenv("LOCAL_RANK", "1")  # under torchrun each rank takes its own GPU
+    assert trainer.resolve_device("auto") == torch.device("cuda", 1) == trainer.resolve_device("cuda")
+    assert trainer.resolve_device("cpu") == torch.device("cpu")
+
+
+def test_device_is_how_a_run_executes_not_what_it_computes() -> None:
+    """A run started on a GPU resumes on the CPU (and back): device is not part of the resume fingerprint."""
+    assert trainer._semantic({"loop": {"device": "cuda", "lr": 1.0, "bf16": True}}) == {"loop": {"lr": 1.0}}
+
+
+@pytest.mark.parametrize("device, backend", [("cpu", "gloo"), ("cuda", "nccl")])
+def test_torchrun_backend_follows_the_device(monkeypatch, device, backend) -> None:
+    seen = []
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setattr(trainer.dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(trainer.dist, "init_process_group", lambda b: seen.append(b))
+    trainer.init_distributed(torch.device(device))
+    assert seen == [backend]
+
+
+def test_cpu_fit_with_device_auto_is_the_cpu_path(tmp_path: Path, monkeypatch) -> None:
+    """No GPU: device = "auto" trains exactly as "cpu" (same weights), and the model comes back on the CPU."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    x, y = _data()
+    outs = []
+    for dev in ("auto", "cpu"):
+        torch.manual_seed(0)
+        m = registry.build("fer_vgg", widths=(4, 8), depth=1)
+        trainer.fit(m, x, y, x[:32], y[:32], Preprocess(), trainer.LoopConfig(epochs=1, batch_size=32, threads=1,
+                    device=dev), augment.AugConfig(), tmp_path / dev, fingerprint={})
+        assert next(m.parameters()).device.type == "cpu"
+        outs.append(m.state_dict())
+    for k in outs[0]:
+        torch.testing.assert_close(outs[0][k], outs[1][k], rtol=0, atol=0, msg=k)
+
+
+# ------------------------------------------------------------ training ingredients for the ablations (issue 20)
+def _fit_with(work: Path, epochs: int, max_run: int | None = None, **loop):
+    torch.manual_seed(0)
+    model = registry.build("fer_vgg", widths=(4, 8), depth=1)
+    x, y = _data()
+    cfg = trainer.LoopConfig(**{**dict(epochs=epochs, batch_size=32, lr=3e-3, threads=1, seed=0, patience=100),
+                                **loop})
+    st = trainer.fit(model, x, y, x[:32], y[:32], Preprocess(), cfg, augment.AugConfig(), work,
+                     fingerprint={"loop": {**loop}}, max_epochs_this_run=max_run)
+    return model, st
+
+
+@pytest.mark.parametrize("loop", [dict(mixup_alpha=1.0), dict(cutmix_alpha=1.0),
+                                  dict(mixup_alpha=0.4, cutmix_alpha=1.0, mix_p=0.5),
+                                  dict(optimizer="sgd", lr=0.01, momentum=0.9)],
+                         ids=["mixup", "cutmix", "both", "sgd-nesterov"])
+def test_mixing_and_sgd_runs_resume_exactly(tmp_path: Path, loop) -> None:
+    """A mixed or SGD run stopped after epoch 1 and resumed ends bit-identical to the uninterrupted run (the
+    mixing draws are seeded per epoch), and it trains: the weights move and the loss is finite."""
+    full, st_full = _fit_with(tmp_path / "full", 2, **loop)
+    _fit_with(tmp_path / "resumed", 2, max_run=1, **loop)
+    resumed, st = _fit_with(tmp_path / "resumed", 2, **loop)
+    assert st.epoch == 2 and all(np.isfinite(r["train_loss"]) for r in st.history)
+    for (k, a), (_, b) in zip(full.state_dict().items(), resumed.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
+    torch.manual_seed(0)
+    fresh = registry.build("fer_vgg", widths=(4, 8), depth=1)
+    assert any(not torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), full.state_dict().values()))
+
+
+def test_mix_batch_blends_or_pastes_and_reports_the_weight_it_used() -> None:
+    x = torch.arange(4 * 1 * 8 * 8, dtype=torch.float32).reshape(4, 1, 8, 8)
+    cfg = trainer.LoopConfig(mixup_alpha=1.0)
+    out, perm, lam = trainer.mix_batch(x, cfg, torch.Generator().manual_seed(3))
+    assert 0 < lam < 1 and sorted(perm.tolist()) == [0, 1, 2, 3]
+    torch.testing.assert_close(out, lam * x + (1 - lam) * x[perm])
+    out2, perm2, lam2 = trainer.mix_batch(x, cfg, torch.Generator().manual_seed(3))
+    assert lam2 == lam and torch.equal(perm2, perm) and torch.equal(out2, out)  # reproducible from the stream
+    cut = trainer.LoopConfig(cutmix_alpha=1.0)
+    for seed in range(20):
+        out, perm, lam = trainer.mix_batch(x, cut, torch.Generator().manual_seed(seed))
+        kept = (out == x).float().mean().item()  # pixels of a face that were not pasted over
+        moved = perm != torch.arange(4)
+        if moved.all():  # every row got a partner: the share of its own pixels is lam exactly
+            assert kept == pytest.approx(lam, abs=1e-6)
+        assert 0 <= lam <= 1
+    off = trainer.LoopConfig(mixup_alpha=1.0, mix_p=0.0)
+    out, perm, lam = trainer.mix_batch(x, off, torch.Generator().manual_seed(0))
+    assert lam == 1.0 and out is x and torch.equal(perm, torch.arange(4))
+
+
+def test_sgd_is_nesterov_and_bad_mixing_values_are_refused() -> None:
+    groups = [{"params": [torch.nn.Parameter(torch.zeros(2))], "weight_decay": 0.0}]
+    opt = trainer.make_optimizer(groups, trainer.LoopConfig(optimizer="sgd", lr=0.01, momentum=0.9))
+    assert isinstance(opt, torch.optim.SGD) and opt.defaults["nesterov"] and opt.defaults["momentum"] == 0.9
+    assert isinstance(trainer.make_optimizer(groups, trainer.LoopConfig()), torch.optim.AdamW)
+    for bad, frag in ((dict(mixup_alpha=float("nan")), "mixup_alpha"), (dict(cutmix_alpha=-1), "cutmix_alpha"),
+                      (dict(mix_p=1.5), "mix_p"), (dict(momentum=1.0), "momentum"), (dict(optimizer="lamb"), "sgd")):
+        with pytest.raises(ValueError, match=frag):
+            trainer.LoopConfig(**bad)
+
+
+def test_runs_from_before_the_new_settings_keep_their_fingerprint() -> None:
+    """momentum under Adam and mixing settings with mixing off change nothing, so they are not in the fingerprint:
+    a resume state written before they existed is still this run's."""
+    from dataclasses import asdict
+    old = {k: v for k, v in asdict(trainer.LoopConfig()).items()
+           if k not in ("momentum", "mixup_alpha", "cutmix_alpha", "mix_p")}
+    new = asdict(trainer.LoopConfig())
+    assert trainer._semantic({"loop": new}) == trainer._semantic({"loop": old})
+    sgd = asdict(trainer.LoopConfig(optimizer="sgd", mixup_alpha=0.2))
+    assert "momentum" in trainer._semantic({"loop": sgd})["loop"] and "mixup_alpha" in trainer._semantic(
+        {"loop": sgd})["loop"]
+
+
+def test_crop_training_takes_random_crops_inside_the_face() -> None:
+    cfg = augment.AugConfig(crop=0.9, rotation=0, flip=False, brightness=0, contrast=0, erase_p=0)
+    p = augment.sample_params(2000, cfg, augment.epoch_generator(0, 0))
+    assert torch.allclose(p[:, augment.SCALE], torch.full((2000,), 1 / 0.9))
+    assert p[:, augment.TX].abs().max() <= 0.05 + 1e-6 and p[:, augment.TY].abs().max() <= 0.05 + 1e-6
+    assert p[:, augment.TX].abs().max() > 0.045  # the whole range is used
+    # the centre crop (no shift) is the central 90 % of the face resized back: a face with a dark 2-px frame and a
+    # bright inside shows no frame at all
+    img = torch.full((1, 48, 48), 200, dtype=torch.uint8)
+    img[:, :2, :] = img[:, -2:, :] = img[:, :, :2] = img[:, :, -2:] = 0
+    centre = p[:1].clone()
+    centre[:, augment.TX] = centre[:, augment.TY] = 0
+    assert augment.apply(img, centre).min() > 150 and augment.apply(img, p[:1] * 0 + augment.sample_params(
+        1, augment.AugConfig(enabled=False), augment.epoch_generator(0, 0))).min() == 0
+    assert "crop" not in augment.AugConfig().to_dict() and augment.AugConfig(crop=0.85).to_dict()["crop"] == 0.85
+    with pytest.raises(ValueError, match="crop"):
+        augment.AugConfig(crop=1.0)
