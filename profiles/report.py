@@ -340,8 +340,19 @@ def _save(fig, path: Path) -> None:
         fig.savefig(tmp, format="png", dpi=130, bbox_inches="tight")
 
 
+def _x(r: dict[str, Any], xkey: str) -> float | None:
+    if xkey == "size":
+        return r["size"]["mb"]
+    if xkey == "macs":
+        return r["macs"] / 1e6 if r.get("macs") else None
+    face = (r.get("latency") or {}).get("face")
+    return face["p95_ms"] if face else None
+
+
 def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: bool,
              peers: dict[str, Any] | None = None, quoted: tuple[QuotedRow, ...] = ()) -> None:
+    """Accuracy [CI] against ``xkey`` ("size", "latency" or "macs"). Points carry numbers, and a key beside the
+    axes names them, so that artifacts close together (1-10 MB holds most of them) never overprint."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -349,50 +360,59 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
 
     level = report["profile"]["accuracy"]["ci_level"]
     floor = report["profile"]["accuracy"]["floor"]
-    recs = [r for r in report["artifacts"] if r.get("accuracy") and r["latency"].get("face")]
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    for r in recs:
+    recs = [r for r in report["artifacts"] if r.get("accuracy") and r["latency"].get("face")
+            and _x(r, xkey) is not None]
+    fig, (ax, key) = plt.subplots(1, 2, figsize=(11, 5.0), gridspec_kw={"width_ratios": [3.0, 1.35]})
+    key.axis("off")
+    lines: list[tuple[str, str]] = []
+
+    marks: dict[tuple[float, float], list[tuple[str, float, float, str]]] = {}
+
+    def mark(label: str, x: float, y: float, color: str) -> None:  # points that coincide share one label "2,3"
+        spot = (round(math.log10(x), 2) if log_x and x > 0 else round(x, 3), round(y, 3))
+        marks.setdefault(spot, []).append((label, x, y, color))
+
+    for i, r in enumerate(recs, 1):
         a = r["accuracy"]
-        x = r["size"]["mb"] if xkey == "size" else r["latency"]["face"]["p95_ms"]
+        x = _x(r, xkey)
         ok = r["verdict"]["verdict"] == "pass"
         ax.errorbar([x], [a["accuracy"]], yerr=[[a["accuracy"] - a[f"ci{level}_low"]],
                                                 [a[f"ci{level}_high"] - a["accuracy"]]],
                     fmt="*" if r.get("pareto") else "o", ms=13 if r.get("pareto") else 7, capsize=4,
                     color="tab:green" if ok else "tab:red", ecolor="0.3", zorder=3)
-        ax.annotate(f"{r['name']}\n({r['stage']})", (x, a["accuracy"]), textcoords="offset points", xytext=(8, 4),
-                    fontsize=7)
+        mark(str(i), x, a["accuracy"], "black")
+        lines.append((f"{i:>2} {r['name'][:34]} ({r['stage']})", "black"))
+        lines.append((f"   {a['accuracy'] * 100:.2f} %, {x:.3g}{'★' if r.get('pareto') else ''}", "0.35"))
     first = True
-    for r in _peer_rows(peers):  # measured here: CI error bars, blue squares
+    for j, r in enumerate(_peer_rows(peers), 1):  # measured here: CI error bars, blue squares
         a = r["accuracy"]
-        face = (r.get("latency") or {}).get("face")
-        if xkey != "size" and not face:
+        x = _x(r, xkey)
+        if x is None:
             continue
-        x = r["size"]["mb"] if xkey == "size" else face["p95_ms"]
         ax.errorbar([x], [a["accuracy"]], yerr=[[a["accuracy"] - a[f"ci{level}_low"]],
                                                 [a[f"ci{level}_high"] - a["accuracy"]]],
                     fmt="s", ms=7, capsize=4, color="tab:blue", ecolor="0.3", zorder=3,
                     label="peer, measured here" if first else None)
         first = False
-        ax.annotate(f"{_peer_name(r, peers)}\n(peer)", (x, a["accuracy"]), textcoords="offset points", xytext=(8, -14),
-                    fontsize=7, color="tab:blue")
+        mark(f"P{j}", x, a["accuracy"], "tab:blue")
+        lines.append((f"P{j} {_peer_name(r, peers)[:34]} (peer)", "tab:blue"))
+        lines.append((f"   {a['accuracy'] * 100:.2f} %, {x:.3g}", "0.35"))
     first = True
-    for q in quoted:  # quoted: hollow grey diamonds, no error bars
+    for j, q in enumerate(quoted if xkey == "size" else (), 1):  # quoted: hollow grey diamonds, no error bars
         ax.plot([q.size_mb], [q.accuracy], "D", ms=8, mfc="none", mec="0.35", mew=1.4, zorder=3,
                 label=f"paper's Table 1 ({QUOTED})" if first else None)
         first = False
-        ax.annotate(f"{q.name}\n(quoted)", (q.size_mb, q.accuracy), textcoords="offset points", xytext=(-9, -5),
-                    fontsize=7, color="0.35", ha="right", va="top")
-    front = sorted((r for r in recs if r.get("pareto")),
-                   key=lambda r: r["size"]["mb"] if xkey == "size" else r["latency"]["face"]["p95_ms"])
+        mark(f"Q{j}", q.size_mb, q.accuracy, "0.35")
+        lines.append((f"Q{j} {q.name[:34]} (quoted)", "0.35"))
+    front = sorted((r for r in recs if r.get("pareto")), key=lambda r: _x(r, xkey))
     if len(front) > 1:
-        xs = [r["size"]["mb"] if xkey == "size" else r["latency"]["face"]["p95_ms"] for r in front]
-        ax.plot(xs, [r["accuracy"][f"ci{level}_low"] for r in front], "--", color="tab:blue", lw=1,
-                label=f"Pareto frontier ({level}% lower bound)")
+        ax.plot([_x(r, xkey) for r in front], [r["accuracy"][f"ci{level}_low"] for r in front], "--",
+                color="tab:blue", lw=1, label=f"Pareto frontier ({level}% lower bound)")
     ax.axhline(floor, color="tab:orange", ls=":", label=f"floor on the {level}% lower bound ({floor})")
     if xkey == "size":
         ax.axvline(report["profile"]["budget"]["model_file_mb"] - report["profile"]["budget"]["detector_files_mb"],
                    color="tab:purple", ls=":", label="file budget")
-    else:
+    elif xkey == "latency":
         ax.axvline(report["profile"]["latency"]["face_p95_ms"], color="tab:purple", ls=":", label="face p95 budget")
     if log_x:
         ax.set_xscale("log")
@@ -400,10 +420,19 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"accuracy (n={n}), {level}% Wilson CI")
     kinds = " · blue ■ peer" if peers else ""
-    kinds += " · ◇ quoted" if quoted else ""
+    kinds += " · ◇ quoted" if quoted and xkey == "size" else ""
     ax.set_title(f"profile {report['profile']['name']}: ★ Pareto, green pass / red fail{kinds}", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="lower right")
+    for group in marks.values():
+        _, x, y, color = group[0]
+        ax.annotate(",".join(g[0] for g in group), (x, y), textcoords="offset points", xytext=(5, 5), fontsize=7,
+                    color=color, fontweight="bold")
+    step = min(0.045, 0.95 / max(1, len(lines)))
+    for k, (text, color) in enumerate(lines):
+        key.text(0.0, 1.0 - k * step, text, transform=key.transAxes, va="top", ha="left", fontsize=6.8,
+                 family="monospace", color=color)
+    fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
 
@@ -451,11 +480,14 @@ def write_report(report: dict[str, Any], out_dir: str | Path,
     out_dir.mkdir(parents=True, exist_ok=True)
     plots = {"accuracy vs size": out_dir / "accuracy_vs_size.png",
              "accuracy vs latency": out_dir / "accuracy_vs_latency.png",
+             "accuracy vs MACs": out_dir / "accuracy_vs_macs.png",
              "confusion matrices": out_dir / "confusion.png"}
     _scatter(report, "size", "model file size (MB, log scale)", plots["accuracy vs size"], log_x=True, peers=peers,
              quoted=PAPER_TABLE1)
     _scatter(report, "latency", "latency per face, batch 1, p95 (ms, log scale)", plots["accuracy vs latency"],
              log_x=True, peers=peers)
+    _scatter(report, "macs", "multiply-accumulates per view (M, log scale)", plots["accuracy vs MACs"], log_x=True,
+             peers=peers)
     confusion_plot(report, plots["confusion matrices"])
     plots = {k: str(v) for k, v in plots.items() if v.exists()}
     md = out_dir / "profile.md"

@@ -163,7 +163,7 @@ def test_profile_run_end_to_end(profiled, chain):
     assert all(r["verdict"]["verdict"] == "pass" for r in rep["artifacts"]), [r["verdict"]["summary"]
                                                                                   for r in rep["artifacts"]]
     out = profiled["out"]
-    for f in ("profile.md", "accuracy_vs_size.png", "accuracy_vs_latency.png", "confusion.png"):
+    for f in ("profile.md", "accuracy_vs_size.png", "accuracy_vs_latency.png", "accuracy_vs_macs.png", "confusion.png"):
         assert (out / f).stat().st_size > 0
     assert (out / "accuracy_vs_size.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / "profile.md").read_text()
