@@ -48,6 +48,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from ferry import hostinfo  # noqa: E402  (stdlib only)
+from ferry.stats import paired_test  # noqa: E402
 from ferry_robot import LABELS  # noqa: E402
 from ferry_robot.bundle import load_bundle  # noqa: E402
 from ferry_robot.compose import compose_frame, fer_dir, load_faces  # noqa: E402
@@ -367,6 +368,8 @@ def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropP
            "acc_original_all": float((orig_pred == labels).mean()),
            "acc_original_all_ci": wilson(int((orig_pred == labels).sum()), len(labels)),
            "acc_original_found": float(ref.mean()), "acc_original_found_ci": wilson(int(ref.sum()), len(ref)),
+           # per found face (in this order), so runs of two bundles on the same faces can be paired afterwards
+           "found_faces": [int(i) for i in mi], "correct_original": "".join("1" if c else "0" for c in ref),
            "policies": []}
     for pol in policies:
         crops = [pol.crop(g, b) for _, b, g in matched]
@@ -375,7 +378,8 @@ def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropP
         res["policies"].append({"margin": pol.margin, "shift_y": pol.shift_y, "acc": float(ok.mean()),
                                 "acc_ci": wilson(int(ok.sum()), len(ok)), "delta_vs_original": float(ok.mean() -
                                                                                                       ref.mean()),
-                                "delta_ci": paired_ci(ref, ok)})
+                                "delta_ci": paired_ci(ref, ok), "mcnemar_p": paired_test(ref, ok).p_value,
+                                "correct": "".join("1" if c else "0" for c in ok)})
         print("crop policy margin {:+.2f} shift {:+.2f}: acc {:.3f} (original crops {:.3f}, n={})".format(
             pol.margin, pol.shift_y, ok.mean(), ref.mean(), len(ok)), file=sys.stderr)
     return res
