@@ -349,6 +349,11 @@ def _x(r: dict[str, Any], xkey: str) -> float | None:
     return face["p95_ms"] if face else None
 
 
+def _short(name: str, width: int = 38) -> str:
+    """A name for the key panel: long names keep their end (".framed.int8" tells siblings apart), not their start."""
+    return name if len(name) <= width else "…" + name[-(width - 1):]
+
+
 def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: bool,
              peers: dict[str, Any] | None = None, quoted: tuple[QuotedRow, ...] = ()) -> None:
     """Accuracy [CI] against ``xkey`` ("size", "latency" or "macs"). Points carry numbers, and a key beside the
@@ -362,7 +367,9 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
     floor = report["profile"]["accuracy"]["floor"]
     recs = [r for r in report["artifacts"] if r.get("accuracy") and r["latency"].get("face")
             and _x(r, xkey) is not None]
-    fig, (ax, key) = plt.subplots(1, 2, figsize=(11, 5.0), gridspec_kw={"width_ratios": [3.0, 1.35]})
+    n_lines = len(recs) + len(_peer_rows(peers)) + (len(quoted) if xkey == "size" else 0)
+    fig, (ax, key) = plt.subplots(1, 2, figsize=(13, max(5.0, 0.8 + 0.17 * n_lines)),
+                                  gridspec_kw={"width_ratios": [3.0, 2.0]})
     key.axis("off")
     lines: list[tuple[str, str]] = []
 
@@ -381,8 +388,8 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
                     fmt="*" if r.get("pareto") else "o", ms=13 if r.get("pareto") else 7, capsize=4,
                     color="tab:green" if ok else "tab:red", ecolor="0.3", zorder=3)
         mark(str(i), x, a["accuracy"], "black")
-        lines.append((f"{i:>2} {r['name'][:34]} ({r['stage']})", "black"))
-        lines.append((f"   {a['accuracy'] * 100:.2f} %, {x:.3g}{'★' if r.get('pareto') else ''}", "0.35"))
+        lines.append((f"{i:>2} {_short(r['name'])} ({r['stage']}) {a['accuracy'] * 100:.2f} %, {x:.3g}"
+                      f"{' ★' if r.get('pareto') else ''}", "black"))
     first = True
     for j, r in enumerate(_peer_rows(peers), 1):  # measured here: CI error bars, blue squares
         a = r["accuracy"]
@@ -395,15 +402,15 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
                     label="peer, measured here" if first else None)
         first = False
         mark(f"P{j}", x, a["accuracy"], "tab:blue")
-        lines.append((f"P{j} {_peer_name(r, peers)[:34]} (peer)", "tab:blue"))
-        lines.append((f"   {a['accuracy'] * 100:.2f} %, {x:.3g}", "0.35"))
+        lines.append((f"P{j} {_short(_peer_name(r, peers))} (peer) {a['accuracy'] * 100:.2f} %, {x:.3g}",
+                      "tab:blue"))
     first = True
     for j, q in enumerate(quoted if xkey == "size" else (), 1):  # quoted: hollow grey diamonds, no error bars
         ax.plot([q.size_mb], [q.accuracy], "D", ms=8, mfc="none", mec="0.35", mew=1.4, zorder=3,
                 label=f"paper's Table 1 ({QUOTED})" if first else None)
         first = False
         mark(f"Q{j}", q.size_mb, q.accuracy, "0.35")
-        lines.append((f"Q{j} {q.name[:34]} (quoted)", "0.35"))
+        lines.append((f"Q{j} {_short(q.name)} (quoted) {q.accuracy * 100:.2f} %", "0.35"))
     front = sorted((r for r in recs if r.get("pareto")), key=lambda r: _x(r, xkey))
     if len(front) > 1:
         ax.plot([_x(r, xkey) for r in front], [r["accuracy"][f"ci{level}_low"] for r in front], "--",

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The accuracy / latency / size / MACs front of every committed student and teacher, as the robot runs them
+# (flip TTA), on this host: each reference checkpoint -> ONNX fp32 -> int8 (AVX2 u8s8), then one profile over all
+# of them (same process, side by side). Run it alone on the machine; on an AVX2-only host it is the robot's ISA.
+#   FER2013_DIR=../shared/data/fer2013 bash benchmarks/bench_front.sh [OUT=reports/front]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+OUT=${1:-reports/front}
+A=$OUT/artifacts
+: "${FER2013_DIR:?set FER2013_DIR to the FER2013 folder}"
+mkdir -p "$A"
+lscpu | grep -E 'Model name' | tee "$OUT/host.txt"
+grep -o -w -E 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_int8' /proc/cpuinfo | sort -u | tr '\n' ' ' | tee -a "$OUT/host.txt"; echo
+CKPTS=(
+  fer_vgg_w48.fer2013.pruned30.ens3kd.framed   # ensemble-distilled, robot-framed fine-tune
+  fer_vgg_w48.fer2013.pruned30.ens3kd          # ensemble-distilled (release of 2026-12-17 06:05)
+  fer_vgg_w48.fer2013.pruned30                 # w48-distilled pruned (release before it)
+  fer_vgg_w48.fer2013                          # teacher, 80 epochs
+  fer_resnet_w32.fer2013                       # teacher, 55 epochs
+  fer_vgg_w32.fer2013                          # reference teacher, 10 epochs
+  fer_vgg_w32.kd48.fer2013                     # w32 KD student of the w48
+  fer_vgg_w16.fer2013                          # the small student
+)
+ARTS=()
+for c in "${CKPTS[@]}"; do
+  if [ ! -f "$A/$c.int8.onnx" ]; then
+    $PY -m export.onnx_export --src "models/reference/$c.safetensors" --out "$A" >/dev/null
+    $PY -m export.quantize --src "$A/$c.onnx.artifact.json" --out "$A" >/dev/null
+  fi
+  ARTS+=("$A/$c.onnx" "$A/$c.int8.onnx")
+done
+$PY -m profiles.run "${ARTS[@]}" models/reference/fer_vgg_w48.fer2013.safetensors --search models/reference \
+  --data "$FER2013_DIR" --tta flip --out "$OUT/profile_flip"
