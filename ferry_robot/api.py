@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from ferry_robot.bundle import load_bundle
+from ferry_robot.bundlepath import default_bundle
 from ferry_robot.pipeline import Pipeline, detect_config
 
 Image = Union[np.ndarray, str]
@@ -36,8 +37,6 @@ class EmotionRecognizer(object):
 
     def __init__(self, bundle: Optional[str] = None, detector: str = "yunet", threads: int = 2,
                  tta: Optional[str] = None, detect_width: Optional[int] = None) -> None:
-        from ferry_robot.cli import default_bundle
-
         self.bundle = load_bundle(bundle or default_bundle())
         overrides = {"every": 1}  # type: Dict[str, Any]
         if detect_width is not None:

@@ -28,6 +28,7 @@ import os
 from typing import Any, Dict, List, Optional, Tuple
 
 from ferry_robot import tta as tta_mod
+from ferry_robot.bundlepath import bare_name_problem
 from ferry_robot.detect import sha256_of
 from ferry_robot.preprocess import ContractError, Preprocess
 
@@ -44,17 +45,6 @@ TTA_KEYS = {"mode", "merge"}
 
 class BundleError(ValueError):
     """A release bundle is invalid; the message lists every problem and the bundle's path."""
-
-
-def bare_name_problem(name: Any, what: str) -> Optional[str]:
-    """Why ``name`` is not a bare file name inside the bundle folder, or None."""
-    if not isinstance(name, str) or not name:
-        return "{} must be a file name (a non-empty string), got {!r}".format(what, name)
-    if (name in (".", "..") or "/" in name or "\\" in name or os.path.isabs(name) or "\0" in name
-            or os.path.basename(name) != name):
-        return ("{} is {!r}: it must be a bare file name inside the bundle folder (no folders, no '..', not "
-                "absolute), e.g. 'model.onnx'".format(what, name))
-    return None
 
 
 def _number(v: Any) -> bool:

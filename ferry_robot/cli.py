@@ -37,8 +37,8 @@ import numpy as np
 
 log = logging.getLogger("ferry_robot.cli")
 
-DEFAULT_BUNDLE = os.path.join("models", "release", "current")
-_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from ferry_robot.bundlepath import DEFAULT_BUNDLE
+
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp")
 VIDEO_EXTS = (".avi", ".mp4", ".mkv")
 MAX_IMAGE_BYTES = 256 << 20  # an encoded image larger than this is refused before it is read
@@ -48,24 +48,15 @@ class UsageError(Exception):
     """Bad input the user can fix; the message names the input and says how. Exit status 2."""
 
 
-PACKAGED_BUNDLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "release")  # in the ferry-robot wheel
-
 
 def default_bundle() -> str:
-    """$FERRY_BUNDLE, else models/release/current relative to the working directory, else to the source checkout,
-    else the release bundle packed into the installed ``ferry-robot`` wheel."""
-    env = os.environ.get("FERRY_BUNDLE")
-    if env:
-        return env
-    for base in (os.getcwd(), _REPO):
-        p = os.path.join(base, DEFAULT_BUNDLE)
-        if os.path.isdir(p):
-            return p
-    if os.path.isfile(os.path.join(PACKAGED_BUNDLE, "manifest.json")):
-        return PACKAGED_BUNDLE
-    raise UsageError("no --model given and no release bundle at {} (looked in {} and {}, and in the installed "
-                     "wheel); pass --model BUNDLE_DIR (a folder with model.onnx + manifest.json), set FERRY_BUNDLE, "
-                     "or commit a release bundle at {}".format(DEFAULT_BUNDLE, os.getcwd(), _REPO, DEFAULT_BUNDLE))
+    """The bundle to run when --model is not given (``ferry_robot.bundlepath.default_bundle``), as a UsageError."""
+    from ferry_robot.bundlepath import NoBundle, default_bundle as find
+
+    try:
+        return find()
+    except NoBundle as e:
+        raise UsageError(str(e))
 
 
 class _Parser(argparse.ArgumentParser):

@@ -490,7 +490,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             lg.disabled = False
 
     from ferry_robot.bundle import BundleError, load_bundle
-    from ferry_robot.cli import UsageError, default_bundle
+    from ferry_robot.bundlepath import default_bundle
     from ferry_robot.pipeline import Pipeline, detect_config
 
     try:
@@ -503,7 +503,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             overrides["detect_width"] = cfg.detect_width
         pipeline = Pipeline.from_bundle(bundle, threads=cfg.threads, crop=bundle.crop_policy(align=cfg.align),
                                         detect=detect_config(bundle, cfg.detector, **overrides))
-    except (ValueError, BundleError, UsageError) as e:  # ClassifierError, DetectorError are ValueErrors too
+    except (ValueError, BundleError) as e:  # ClassifierError, DetectorError are ValueErrors too
         rospy.logfatal("ferry: {}".format(e))
         rospy.signal_shutdown("bad configuration")
         return 2

@@ -56,7 +56,7 @@ def png_to_faces(path: str, n: int, size: Tuple[int, int]) -> np.ndarray:
 
 def _entry_problem(entry: Any, name: str, keys: Tuple[str, ...]) -> Optional[str]:
     """A file entry of the block: an object naming ``keys``, its file a bare name inside the bundle."""
-    from ferry_robot.bundle import bare_name_problem
+    from ferry_robot.bundlepath import bare_name_problem
 
     if not isinstance(entry, dict) or not all(k in entry for k in keys):
         return "selftest.{} must name {}".format(name, ", ".join(keys))

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ferry_robot import LABELS
-from ferry_robot import cli
+from ferry_robot import bundlepath, cli
 from ferry_robot.compose import compose_frame
 from robot_helpers import (GRACE, TINY_BUNDLE, detectable_face, fer_faces, make_bundle, match, need_yunet,
                            single_face_frame)
@@ -75,8 +75,8 @@ def test_missing_inputs_exit_2_with_the_fix(tmp_path, monkeypatch, caplog) -> No
     assert cli.main(["--model", TINY_BUNDLE, "--image", str(tmp_path / "nope.png")]) == 2
     assert "no such file" in caplog.text
     monkeypatch.chdir(str(tmp_path))
-    monkeypatch.setattr(cli, "_REPO", str(tmp_path))
-    monkeypatch.setattr(cli, "PACKAGED_BUNDLE", str(tmp_path / "no-wheel-bundle"))
+    monkeypatch.setattr(bundlepath, "_REPO", str(tmp_path))
+    monkeypatch.setattr(bundlepath, "PACKAGED_BUNDLE", str(tmp_path / "no-wheel-bundle"))
     monkeypatch.delenv("FERRY_BUNDLE", raising=False)
     img = str(tmp_path / "x.png")
     cv2.imwrite(img, np.zeros((64, 64, 3), np.uint8))
@@ -90,11 +90,11 @@ def test_missing_inputs_exit_2_with_the_fix(tmp_path, monkeypatch, caplog) -> No
 
 def test_default_bundle_order_env_then_checkout_then_the_wheels_own(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(str(tmp_path))
-    monkeypatch.setattr(cli, "_REPO", str(tmp_path / "checkout"))
+    monkeypatch.setattr(bundlepath, "_REPO", str(tmp_path / "checkout"))
     packed = tmp_path / "site" / "release"
     packed.mkdir(parents=True)
     (packed / "manifest.json").write_text("{}")
-    monkeypatch.setattr(cli, "PACKAGED_BUNDLE", str(packed))
+    monkeypatch.setattr(bundlepath, "PACKAGED_BUNDLE", str(packed))
     monkeypatch.delenv("FERRY_BUNDLE", raising=False)
     assert cli.default_bundle() == str(packed)  # an installed wheel with no checkout around it
     current = tmp_path / "models" / "release" / "current"
