@@ -36,7 +36,7 @@ from ferry.data import load, resolve_data_dir  # noqa: E402
 from ferry.io import write_bytes_atomic, write_json_atomic  # noqa: E402
 from ferry_robot.preprocess import Preprocess  # noqa: E402
 from models.artifact import Artifact  # noqa: E402
-from optimize.prune import load_pruned  # noqa: E402
+from models.checkpoint import load_model  # noqa: E402
 from ferry.hostinfo import hardware  # noqa: E402
 from ferry import stats  # noqa: E402
 
@@ -83,7 +83,7 @@ def onnx_for(root: Path, parent: Artifact, stage: str = "onnx") -> Artifact | No
 
 
 def torch_runner(art: Artifact, threads: int) -> tuple[Callable[[np.ndarray], np.ndarray], dict[str, Any]]:
-    model, card = load_pruned(art.path)
+    model, card = load_model(art.path)
     model.eval()
 
     def run(x: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from models.artifact import Artifact
 from optimize import augment, trainer
-from optimize.distill import LogitCache, online_loss_fn
+from optimize.kd import LogitCache, online_loss_fn
 from ferry.hostinfo import hardware
 
 

@@ -20,7 +20,7 @@ from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from models.artifact import Artifact
 from optimize import augment
-from optimize.distill import LogitCache
+from optimize.kd import LogitCache
 from ferry.hostinfo import hardware
 
 

@@ -99,16 +99,12 @@ class QuantizeConfig:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def host_isa() -> list[str]:
-    return hostinfo.isa()
-
-
 def resolve_target(target: str) -> tuple[str, str, bool]:
     """(target name, activation type, reduce_range) — "host" reads this machine's ISA flags."""
     if target == "host":
         import platform
 
-        isa = host_isa()
+        isa = hostinfo.isa()
         if platform.machine() in ("aarch64", "arm64"):
             target = "arm64"
         elif "avx512_vnni" in isa or "amx_int8" in isa:
@@ -297,7 +293,7 @@ def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_f
     if not faster:
         log.warning("quantize: int8 is SLOWER than its fp32 on this machine (%.3f ms vs %.3f ms median, batch 1, "
                     "%d threads, ISA %s) — recorded as int8_faster_than_fp32=false", lat_int8["median_ms"],
-                    lat_fp32["median_ms"], cfg.bench_threads, host_isa())
+                    lat_fp32["median_ms"], cfg.bench_threads, hostinfo.isa())
     hw = hostinfo.hardware()
     metrics = {
         **save_info, "params": src.metrics.get("params"), "macs": src.metrics.get("macs"),

@@ -7,8 +7,9 @@
 runtime's own reader), as ``ferry-robot --model models/release/current`` and ``nox -s ship`` expect; the previous
 bundles stay where they are for rollback.
 
-Best = highest lower bound of the accuracy CI (the profile's level), then the smallest file, then the fastest batch-1
-p95 (``profiles.gate.best``). ``--artifact`` picks a passing artifact by name or sha256 prefix instead. Exits 1 when
+Best = the report's ``release_candidate``, which the profile chose among the passing artifacts (``profiles.gate.best``:
+highest lower bound of the accuracy CI, then the smallest file, then the fastest batch-1 p95); release reads that
+choice rather than re-ranking. ``--artifact`` picks a passing artifact by name or sha256 prefix instead. Exits 1 when
 no artifact passed, 2 on bad input; prints the bundle's path and manifest summary as JSON on stdout.
 """
 
@@ -23,7 +24,6 @@ from typing import Any
 from ferry.config import setup_logging
 from ferry_robot.bundle import BundleError
 from models.artifact import Artifact, ArtifactError
-from profiles.gate import best
 
 log = logging.getLogger(__name__)
 RELEASES = Path("models/release")  # a bundle per release, and the ``current`` link the robot reads
@@ -35,7 +35,6 @@ class ReleaseError(ValueError):
 
 def choose(report: dict[str, Any], which: str | None = None) -> dict[str, Any]:
     recs = report["artifacts"]
-    level = report["profile"]["accuracy"]["ci_level"]
     if which:
         hits = [r for r in recs if r["name"] == which or r["sha256"].startswith(which)]
         if len(hits) != 1:
@@ -44,7 +43,13 @@ def choose(report: dict[str, Any], which: str | None = None) -> dict[str, Any]:
         if hits[0]["verdict"]["verdict"] != "pass":
             raise ReleaseError(f"{which}: did not pass the gate: {hits[0]['verdict']['summary']}")
         return hits[0]
-    chosen = best(recs, level)
+    # the profile chose it (profiles.gate.best: highest CI lower bound, then smallest, then fastest); release only
+    # reads that choice, and still refuses it unless its record says it passed
+    rc = report.get("release_candidate") or {}
+    chosen = next((r for r in recs if r["sha256"] == rc.get("sha256") and r["verdict"]["verdict"] == "pass"), None)
+    if chosen is None and rc and any(r["verdict"]["verdict"] == "pass" for r in recs):
+        raise ReleaseError(f"the report's release_candidate {rc.get('name')!r} is not a passing record of it; "
+                           "rerun `nox -s profile`, or pick one with --artifact")
     if chosen is None:
         lines = [f"{r['name']}: {r['verdict']['summary']}" for r in recs]
         raise ReleaseError("no artifact passed profile {!r}; nothing to release:\n  ".format(report["profile"]["name"])

@@ -1,3 +1,3 @@
 """ferry: compress facial-expression-recognition models and ship them to a Tiago++ robot."""
 
-__version__ = "0.1.0"
+# The version lives in one place, ferry_robot.__version__ (pyproject.toml reads it for both distributions).

@@ -155,10 +155,6 @@ def apply_overrides(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     return d
 
 
-def to_dict(cfg: Any) -> dict[str, Any]:
-    return dataclasses.asdict(cfg)
-
-
 def config_from_args(cls: type[T], path: str | None, overrides: Sequence[str] = ()) -> T:
     """``cls`` from an optional TOML file with ``--set key=value`` overrides on top; errors name the file."""
     d = read_toml(path) if path else {}

@@ -89,11 +89,6 @@ class Artifact:
         art._check()
         return art
 
-    def with_metrics(self, **metrics: Any) -> "Artifact":
-        d = asdict(self)
-        d["metrics"] = {**self.metrics, **metrics}
-        return Artifact(**d)
-
     # ------------------------------------------------------------------ IO
     @property
     def record_path(self) -> Path:
@@ -125,7 +120,7 @@ class Artifact:
         if not isinstance(d, dict):
             raise ArtifactError(f"{rec}: a record must be a JSON object")
         fields = {f for f in cls.__dataclass_fields__}
-        required = fields - {"metrics", "versions", "lineage", "created", "labels"}  # labels: records before v0.2
+        required = fields - {"metrics", "versions", "lineage", "created", "labels"}  # labels: absent in the first reference records (w16, w32, w48 of 2026-12-12), which mean LABELS
         missing = sorted(required - set(d))
         unknown = sorted(set(d) - fields)
         if missing:

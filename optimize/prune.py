@@ -45,7 +45,6 @@ from ferry import stats
 log = logging.getLogger(__name__)
 
 IMPORTANCES = ("l2", "taylor")
-load_pruned = checkpoint.load_model  # old name: every checkpoint, pruned or not, loads with models.checkpoint
 
 
 class PruneError(ValueError):

@@ -186,3 +186,61 @@ print("ok")
 def test_floors_import_nothing_above_them():
     proc = subprocess.run([sys.executable, "-c", LAYERS], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]
+
+
+# ------------------------------------------------------------------------ the import graph of the whole tree
+# README "Layers": each package's floor; a module imports its own package and the floors below, and the three stage
+# packages (one floor) never import each other. Read from the source (ast), so every import counts, also the ones
+# inside functions.
+FLOORS = {"ferry_robot": 1, "ferry": 2, "models": 3, "optimize": 4, "export": 4, "profiles": 4, "pipeline": 5,
+          "benchmarks": 6}
+
+
+def _imports(path: Path):
+    import ast
+
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            yield from ((a.name, node.lineno) for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.module, node.lineno
+
+
+def layer_violations(root: Path = REPO) -> list[str]:
+    bad = []
+    for pkg, floor in FLOORS.items():
+        for f in sorted((root / pkg).rglob("*.py")):
+            for mod, line in _imports(f):
+                top = mod.split(".")[0]
+                if top in FLOORS and top != pkg and FLOORS[top] >= floor:
+                    why = "another stage" if FLOORS[top] == floor else "a floor above"
+                    bad.append(f"{f.relative_to(root)}:{line} imports {mod} ({why})")
+    return bad
+
+
+def test_every_import_in_the_tree_points_down_a_floor():
+    assert layer_violations() == []
+
+
+def test_the_layer_check_catches_an_import_up_and_one_across(tmp_path):
+    for pkg, text in (("ferry", "from models import registry\n"), ("export", "import profiles.gate\n"),
+                      ("optimize", "def f():\n    from models import checkpoint\n"), ("models", "")):
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "m.py").write_text(text)
+    assert layer_violations(tmp_path) == ["ferry/m.py:1 imports models (a floor above)",
+                                          "export/m.py:1 imports profiles.gate (another stage)"]
+
+
+def test_only_ferrys_own_names_are_installed():
+    """site-packages gets `ferry` and `ferry_robot`, never generic top-level names such as `models` or `export`
+    (the stages run from the checkout); the version is read from one place."""
+    import tomllib
+
+    from setuptools import find_packages
+
+    py = tomllib.loads((REPO / "pyproject.toml").read_text())
+    found = find_packages(where=str(REPO), include=py["tool"]["setuptools"]["packages"]["find"]["include"])
+    assert {p.split(".")[0] for p in found} == {"ferry", "ferry_robot"}, found
+    assert "models" not in py["tool"]["setuptools"].get("package-data", {})
+    assert "version" in py["project"]["dynamic"] and "version" not in py["project"]
+    assert py["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "ferry_robot.__version__"}
