@@ -9,8 +9,13 @@ The whole recipe is typed and checked when it loads — every stage table, ``[pr
 a later stage's table (``[prune.data] source``, ``[export] parity_source``, ``[quantize] calib_source``) and
 ``[prune] cache_epochs = 0`` mean "the recipe's": the data ``[distill]`` resolved, and the distill cache's epochs.
 So that pruning recovery reuses the teacher logits distill cached (same teacher, images, augmentations, seed and
-TTA), ``[prune]`` also takes ``[distill]``'s ``teacher_tta`` when its own is ``""``, and ``[distill]``'s data
-split, ``[aug]`` and loop seed when its own tables are left at their defaults.
+TTA), ``[prune]`` also takes ``[distill]``'s ``teacher_tta`` when its own is ``""``.
+
+Inheritance is by key, from what the recipe file says (:func:`recipe_from_dict`), never by comparing a value with
+its default: top-level ``[data]``, ``[aug]`` and ``[loop]`` tables are shared by ``[teacher]``, ``[distill]`` and
+``[prune]``, each key unless the stage's own table sets it; then ``[prune.data]`` and ``[prune.aug]`` take every key
+they do not set from ``[distill]``'s, and ``[prune.loop]`` its ``seed``. So ``seed = 0`` written in ``[prune.loop]``
+stays 0.
 """
 
 from __future__ import annotations
@@ -27,16 +32,15 @@ from export.quantize import QuantizationError, QuantizeConfig, quantize
 from ferry import config as cfgio
 from ferry.data import DataError, resolve_data_dir
 from ferry.io import Busy, folder_lock
-from ferry.splits import DataConfig, prepare_source, resolve_source
+from ferry.splits import prepare_source, resolve_source
 from models import ensemble as ensemble_card
 from models.artifact import Artifact, ArtifactError
 from models.checkpoint import CheckpointError
-from optimize.augment import AugConfig
 from optimize.distill import DistillConfig, distill
 from optimize.kd import CacheMismatch, TeacherError, TeacherSignal
 from optimize.prune import PruneConfig, PruneError, prune
 from optimize.teacher import TeacherConfig, train_teacher
-from optimize.trainer import LoopConfig, ResumeError
+from optimize.trainer import ResumeError
 
 log = logging.getLogger(__name__)
 
@@ -69,18 +73,47 @@ class Recipe:
                        distill=replace(self.distill, data=replace(self.distill.data, source=source)))
 
 
+SHARED_TABLES = ("data", "aug", "loop")  # top-level tables the training stages inherit key by key
+TRAINING_STAGES = ("teacher", "distill", "prune")
+
+
+def _table(d: dict, key: str, where: str) -> dict:
+    v = d.get(key, {})
+    if not isinstance(v, dict):
+        raise cfgio.ConfigError(f"{where}: [{key}] must be a table, got {type(v).__name__}")
+    return v
+
+
+def recipe_from_dict(d: dict, where: str = "recipe") -> Recipe:
+    """The typed recipe from a recipe's dict, with the inheritance of the module's doc applied to the keys the
+    dict holds (so an explicit value always wins, even when it equals the default)."""
+    d = dict(d)
+    shared = {k: _table(d, k, where) for k in SHARED_TABLES if k in d}
+    for k in shared:
+        d.pop(k)
+    stages = {s: dict(_table(d, s, where)) for s in TRAINING_STAGES}
+    for s, table in stages.items():
+        for k, v in shared.items():
+            table[k] = {**v, **_table(table, k, f"{where} [{s}]")}
+    distill, prune = stages["distill"], stages["prune"]
+    for k in ("data", "aug"):
+        prune[k] = {**_table(distill, k, f"{where} [distill]"), **_table(prune, k, f"{where} [prune]")}
+    seed = _table(distill, "loop", f"{where} [distill]").get("seed")
+    if seed is not None and "seed" not in _table(prune, "loop", f"{where} [prune]"):
+        prune["loop"] = {**prune.get("loop", {}), "seed": seed}
+    d.update({s: table for s, table in stages.items() if table})
+    return cfgio.from_dict(Recipe, d, where)
+
+
 def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
     """The typed recipe; a missing or invalid file, an unknown key or a bad value anywhere is a ConfigError."""
-    return cfgio.from_dict(Recipe, cfgio.apply_overrides(cfgio.read_toml(path), list(overrides)), str(path))
+    return recipe_from_dict(cfgio.apply_overrides(cfgio.read_toml(path), list(overrides)), str(path))
 
 
 def stage_configs(recipe: Recipe, source: str) -> tuple[PruneConfig, ExportConfig, QuantizeConfig]:
     """The later stages' configs with what they inherit from the recipe filled in (see the module's doc)."""
     p, e, q, d = recipe.prune, recipe.export, recipe.quantize, recipe.distill
-    data = d.data if replace(p.data, source="") == DataConfig() else p.data
-    p = replace(p, data=replace(data, source=p.data.source or source),
-                aug=d.aug if p.aug == AugConfig() else p.aug,
-                loop=replace(p.loop, seed=d.loop.seed) if p.loop.seed == LoopConfig().seed else p.loop,
+    p = replace(p, data=replace(p.data, source=p.data.source or source),
                 teacher_tta=p.teacher_tta or d.teacher_tta,
                 cache_epochs=p.cache_epochs or d.cache_epochs or d.loop.epochs)
     return p, replace(e, parity_source=e.parity_source or source), replace(q, calib_source=q.calib_source or source)

@@ -8,7 +8,7 @@ import pytest
 from ferry import config as cfgio
 from ferry import synthetic
 from pipeline import run as pipeline
-from pipeline.run import Recipe, run, stage_configs
+from pipeline.run import Recipe, recipe_from_dict, run, stage_configs
 from models.artifact import Artifact
 
 
@@ -27,7 +27,7 @@ def _tiny_recipe(tmp_path: Path, root: Path) -> Recipe:
         "quantize": {"calib_n": 32, "eval_n": 16, "sensitivity_n": 8, "bench_runs": 5, "bench_warmup": 2,
                      "min_agreement": 0.0},
     }
-    return cfgio.from_dict(Recipe, d)
+    return recipe_from_dict(d)
 
 
 @pytest.mark.slow
@@ -44,18 +44,52 @@ def test_recipe_chains_every_stage_with_lineage(tmp_path: Path) -> None:
     assert arts["prune"].metrics["params"] < arts["distill"].metrics["params"]
 
 
+@pytest.mark.slow
+def test_a_users_own_timm_convnext_teaches_through_the_cache(tmp_path: Path) -> None:
+    """The path of a user with a fine-tuned ConvNeXt (issue 20): their timm state dict (here random weights with a
+    10-class head, saved as .safetensors) -> [teacher] model.pretrained -> teacher (head replaced, fine-tuned) ->
+    the logit cache -> a ferry student. Tiny dims and 32 px: the path, not the accuracy."""
+    import torch
+    from safetensors.torch import save_file
+
+    from models import registry
+
+    root = synthetic.generate(tmp_path / "emb", train_per_class=10, test_per_class=3)
+    kw = {"depths": [1, 1, 1, 1], "dims": [8, 16, 32, 64]}
+    torch.manual_seed(0)
+    src = registry.build("convnext_tiny", num_classes=10, in_chans=3, depths=(1, 1, 1, 1), dims=(8, 16, 32, 64))
+    weights = tmp_path / "my_finetuned_convnext.safetensors"
+    save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(weights))
+    r = _tiny_recipe(tmp_path, root)
+    d = {"out_dir": r.out_dir, "stages": ["distill"],
+         "teacher": {"name": "convnext_tiny.mine", "data": {"source": str(root)},
+                     "model": {"arch": "convnext_tiny", "model_kwargs": kw, "input_size": 32,
+                               "pretrained": str(weights)},
+                     "loop": {"epochs": 1, "batch_size": 16, "threads": 1}},
+         "distill": {"name": "s", "student": {"arch": "fer_vgg", "model_kwargs": {"widths": [8, 16], "depth": 1}},
+                     "loop": {"epochs": 1, "batch_size": 32, "threads": 1}, "cache_dir": str(tmp_path / "cache"),
+                     "data": {"source": str(root)}}}
+    arts = run(recipe_from_dict(d))
+    teacher, student = arts["teacher"], arts["distill"]
+    rec = teacher.metrics["pretrained"]
+    assert rec["format"] == "timm" and rec["reinitialised"] == ["head.fc.bias", "head.fc.weight"]
+    assert student.lineage[0]["sha256"] == teacher.sha256 and student.lineage[0]["stage"] == "teacher"
+    assert any((tmp_path / "cache").rglob("*")), "the teacher's logits were cached for the student"
+    assert student.metrics["test"]["n"] == 21
+
+
 def test_unknown_stage_is_refused() -> None:
     with pytest.raises(cfgio.ConfigError, match="unknown stage"):
         cfgio.from_dict(Recipe, {"stages": ["distill", "bake"]})
 
 
 def test_later_stages_inherit_the_recipes_data_and_cache_epochs() -> None:
-    r = cfgio.from_dict(Recipe, {"distill": {"cache_epochs": 3, "loop": {"epochs": 7}}})
+    r = recipe_from_dict({"distill": {"cache_epochs": 3, "loop": {"epochs": 7}}})
     p, e, q = stage_configs(r, "/data/fer2013")
     assert p.data.source == e.parity_source == q.calib_source == "/data/fer2013"
     assert p.cache_epochs == 3  # the distill cache's epochs, so prune reuses its teacher logits
-    assert stage_configs(cfgio.from_dict(Recipe, {"distill": {"loop": {"epochs": 7}}}), "d")[0].cache_epochs == 7
-    own = cfgio.from_dict(Recipe, {"prune": {"cache_epochs": 2, "data": {"source": "/p"}},
+    assert stage_configs(recipe_from_dict({"distill": {"loop": {"epochs": 7}}}), "d")[0].cache_epochs == 7
+    own = recipe_from_dict({"prune": {"cache_epochs": 2, "data": {"source": "/p"}},
                                    "export": {"parity_source": "/e"}, "quantize": {"calib_source": "/q"}})
     p, e, q = stage_configs(own, "/data")
     assert (p.cache_epochs, p.data.source, e.parity_source, q.calib_source) == (2, "/p", "/e", "/q")
@@ -66,12 +100,37 @@ def test_prune_takes_the_distill_caches_tta_aug_split_and_seed() -> None:
     """So that recovery reads the logits distill cached (the cache key holds all four), unless prune sets its own."""
     d = {"teacher_tta": "flip", "data": {"drop_conflicts": True, "val_fraction": 0.2},
          "aug": {"rotation": 15.0, "erase_p": 0.5}, "loop": {"seed": 3}}
-    p = stage_configs(cfgio.from_dict(Recipe, {"distill": d}), "/d")[0]
+    p = stage_configs(recipe_from_dict({"distill": d}), "/d")[0]
     assert p.teacher_tta == "flip" and p.aug.rotation == 15.0 and p.aug.erase_p == 0.5 and p.loop.seed == 3
     assert p.data.drop_conflicts and p.data.val_fraction == 0.2 and p.data.source == "/d"
     own = {"teacher_tta": "none", "aug": {"rotation": 5.0}, "data": {"val_fraction": 0.05}, "loop": {"seed": 9}}
-    p = stage_configs(cfgio.from_dict(Recipe, {"distill": d, "prune": own}), "/d")[0]
+    p = stage_configs(recipe_from_dict({"distill": d, "prune": own}), "/d")[0]
     assert (p.teacher_tta, p.aug.rotation, p.data.val_fraction, p.loop.seed) == ("none", 5.0, 0.05, 9)
+
+
+def test_an_explicit_value_is_never_replaced_by_inheritance() -> None:
+    """seed = 0 written in [prune.loop] stays 0 though [distill.loop] has seed 3 (0 is also the default); a data table
+    equal to the defaults is the stage's own too."""
+    d = {"distill": {"loop": {"seed": 3}, "data": {"val_fraction": 0.2}},
+         "prune": {"loop": {"seed": 0}, "data": {"val_fraction": 0.1}}}
+    p = stage_configs(recipe_from_dict(d), "/d")[0]
+    assert p.loop.seed == 0 and p.data.val_fraction == 0.1
+    p = stage_configs(recipe_from_dict({"distill": {"loop": {"seed": 3}}}), "/d")[0]
+    assert p.loop.seed == 3  # unset: inherited, so recovery reads distill's cached logits
+
+
+def test_shared_tables_reach_every_training_stage_key_by_key() -> None:
+    r = recipe_from_dict({"loop": {"seed": 5, "threads": 2}, "aug": {"rotation": 7.0},
+                          "data": {"drop_conflicts": True},
+                          "teacher": {"loop": {"epochs": 9}}, "distill": {"loop": {"threads": 1}}})
+    assert (r.teacher.loop.seed, r.teacher.loop.threads, r.teacher.loop.epochs) == (5, 2, 9)
+    assert (r.distill.loop.seed, r.distill.loop.threads) == (5, 1)  # the stage's own key wins
+    assert r.prune.loop.seed == 5 and r.prune.aug.rotation == 7.0 and r.prune.data.drop_conflicts
+    assert r.teacher.aug.rotation == r.distill.aug.rotation == 7.0 and r.teacher.data.drop_conflicts
+    with pytest.raises(cfgio.ConfigError, match="must be a table"):
+        recipe_from_dict({"loop": 3})
+    with pytest.raises(cfgio.ConfigError, match="unknown key"):
+        recipe_from_dict({"loop": {"sed": 1}})
 
 
 def _bad_recipe_cases():
