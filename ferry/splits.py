@@ -10,10 +10,30 @@ from pathlib import Path
 import numpy as np
 
 from ferry import audit
-from ferry.data import SPLITS, FerData, load, resolve_data_dir, stratified_holdout
+from ferry.data import SPLITS, DataError, FerData, load, resolve_data_dir, stratified_holdout
 from ferry_robot.preprocess import Preprocess
 
 log = logging.getLogger(__name__)
+
+
+# The test splits, by the one definition every stage and evaluation uses: FER2013's Usage (the Kaggle file-name
+# prefix of a folder, the Usage column of the CSV); a face without a prefix under test/ counts as PublicTest.
+TEST_SPLITS = {"public": "PublicTest", "private": "PrivateTest"}
+
+
+def pick_test_split(data: FerData, name: str = "public") -> FerData:
+    """The faces of test split ``name`` ("public" = PublicTest, the default everywhere; "private" = PrivateTest).
+    None there is an error that says which splits the source does hold, instead of scoring zero images."""
+    if name not in TEST_SPLITS:
+        raise DataError(f"test split must be one of {list(TEST_SPLITS)}, got {name!r}")
+    out = data.split(TEST_SPLITS[name])
+    if len(out) == 0:
+        held = {SPLITS[int(i)]: int((data.splits == i).sum()) for i in np.unique(data.splits)}
+        other = [k for k, v in TEST_SPLITS.items() if v in held and k != name]
+        raise DataError(f"{data.source}: no {TEST_SPLITS[name]} faces (files {TEST_SPLITS[name]}_*.jpg under test/, "
+                        f"or CSV rows with that Usage); it holds {held or 'none'}"
+                        + (f": pass --split {other[0]}" if other else ""))
+    return out
 
 
 @dataclass(frozen=True)
@@ -98,9 +118,7 @@ def prepare(cfg: DataConfig, pre: Preprocess, data: FerData | None = None, embed
         drop[idx] = True
         dropped["conflicts"] = int(idx.size)
     train = data.subset(train_mask & ~drop)
-    test = data.split("PublicTest")
-    if len(test) == 0:
-        raise ValueError(f"{data.source}: no PublicTest images (test/<class>/PublicTest_*.jpg); cannot evaluate")
+    test = pick_test_split(data, "public")
     val_mask = stratified_holdout(train.labels, cfg.val_fraction, cfg.seed)
     log.info("data: %s: train %d, val %d, test %d; dropped %s", data.source, int((~val_mask).sum()),
              int(val_mask.sum()), len(test), dropped)

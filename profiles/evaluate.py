@@ -1,12 +1,13 @@
 """Evaluate a model artifact (or an ensemble of them) on FER2013's test split, with or without test-time augmentation.
 
 ``python -m profiles.evaluate ARTIFACT [ARTIFACT ...] --data DIR|CSV [--tta none,flip,tencrop] [--weights 0.6,0.4]
-[--split test|val] [--choose-weights] [--member-tta MODES|choose] [--card OUT.ensemble.json] [--no-cache]``
+[--split public|private|val] [--choose-weights] [--member-tta MODES|choose] [--card OUT.ensemble.json] [--no-cache]``
 
 ARTIFACT is a ferry checkpoint (``.safetensors``; checked against its ``.artifact.json`` when one is beside it), an
 ONNX artifact (``.onnx`` with its ``.artifact.json``) or a release bundle folder (``manifest.json`` + ``model.onnx``).
-Data: a Kaggle-layout folder (every image under ``test/``, whatever its file-name prefix) or the Kaggle CSV (its
-``PublicTest`` rows). Several artifacts are evaluated as an ensemble: the weighted mean of their softmax
+Data: a Kaggle-layout folder (the images under ``test/`` whose file-name prefix is the split's, ``PublicTest_`` by
+default; faces without a FER2013 prefix count as PublicTest) or the Kaggle CSV (the split's Usage rows): the one
+definition of a test split, ``ferry.splits.pick_test_split``, which training's ``prepare()`` also uses. Several artifacts are evaluated as an ensemble: the weighted mean of their softmax
 probabilities (each model under the same TTA unless ``--member-tta``), reported as log-probabilities. TTA views and
 their merge are the robot's own (``ferry_robot.tta``). The last stdout line is one JSON object for the first TTA
 mode: n, accuracy,
@@ -39,6 +40,7 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from ferry.data import DataError, load_csv, load_folder, resolve_data_dir
+from ferry.splits import pick_test_split
 from ferry_robot import LABELS
 from ferry_robot import tta as tta_mod
 from ferry_robot.preprocess import ContractError, Preprocess
@@ -377,16 +379,20 @@ def load_predictor(path: str | Path, threads: int = 2) -> Predictor:
     raise EvaluateError(f"{path}: not an artifact ferry can evaluate (expected .safetensors, .onnx or a bundle folder)")
 
 
-def load_test_split(data: str | Path):
-    """FER2013's test faces: every image under ``DIR/test/`` of a folder, or the PublicTest rows of the CSV."""
+def load_test_split(data: str | Path, split: str = "public"):
+    """A FER2013 test split (``ferry.splits.pick_test_split``: PublicTest by default) of a folder's ``test/`` images
+    or of the Kaggle CSV; a source without that split is an EvaluateError naming the splits it holds."""
     p = Path(data)
-    if p.is_file() and p.suffix.lower() == ".csv":
-        return load_csv(p).split("PublicTest")
-    if p.is_dir():
-        if not (p / "test").is_dir():
-            raise EvaluateError(f"{p}: has no test/ folder (expected test/<class>/*.jpg); pass the FER2013 folder "
-                                f"or the Kaggle fer2013.csv")
-        return load_folder(p, subdirs=("test",))
+    try:
+        if p.is_file() and p.suffix.lower() == ".csv":
+            return pick_test_split(load_csv(p), split)
+        if p.is_dir():
+            if not (p / "test").is_dir():
+                raise EvaluateError(f"{p}: has no test/ folder (expected test/<class>/*.jpg); pass the FER2013 "
+                                    f"folder or the Kaggle fer2013.csv")
+            return pick_test_split(load_folder(p, subdirs=("test",)), split)
+    except DataError as e:
+        raise EvaluateError(str(e)) from None
     raise EvaluateError(f"{p}: neither a FER2013 folder nor a .csv file")
 
 
@@ -461,7 +467,7 @@ def _label(spec: str | tuple[str, ...]) -> str:
 
 
 def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path, threads: int = 2,
-             tta: str | Sequence[str] = "none", weights: Sequence[float] | None = None, split: str = "test",
+             tta: str | Sequence[str] = "none", weights: Sequence[float] | None = None, split: str = "public",
              choose: bool = False, grid_step: float = 0.05, member_tta: str | Sequence[str] | None = None,
              cache: ProbCache | None = None) -> dict:
     """Accuracy of ``artifacts`` (one, an ensemble, or an ensemble card) on the test split (or ``split="val"``)
@@ -474,8 +480,9 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
     for m in modes:
         if m != "auto":
             tta_mod.check_mode(m)
-    if split not in ("test", "val"):
-        raise EvaluateError(f"split must be 'test' or 'val', got {split!r}")
+    split = "public" if split == "test" else split  # "test": the name before PrivateTest could be asked for
+    if split not in ("public", "private", "val"):
+        raise EvaluateError(f"split must be 'public', 'private' or 'val', got {split!r}")
     card_tta = None
     if len(arts) == 1 and str(arts[0]).endswith(ENSEMBLE_SUFFIX):
         card = arts[0]
@@ -512,7 +519,7 @@ def evaluate(artifacts: str | Path | Sequence[str | Path], data_dir: str | Path,
     if split == "val":
         images, labels, content_hash = val[0], val[1], val[2]
     else:
-        data = load_test_split(data_dir)
+        data = load_test_split(data_dir, split)
         images, labels, content_hash = data.images, data.labels, data.content_hash
     chosen: dict[str, dict] = {}
     if choose_tta:
@@ -582,8 +589,9 @@ def main(argv: list[str] | None = None) -> int:
                                                   f"(a release bundle's own, else none); the first is the headline, "
                                                   f"every one is in by_tta (default auto)")
     ap.add_argument("--weights", type=_floats, help="ensemble weights, comma-separated (default: equal)")
-    ap.add_argument("--split", choices=("test", "val"), default="test",
-                    help="test = PublicTest (default); val = the validation slice of Training the models chose on")
+    ap.add_argument("--split", choices=("public", "private", "val", "test"), default="public",
+                    help="public = PublicTest (default; 'test' is the same); private = PrivateTest (by the Kaggle "
+                         "file prefix or the CSV's Usage); val = the validation slice of Training the models chose on")
     ap.add_argument("--choose-weights", action="store_true",
                     help="ensemble: choose the weights per TTA mode on the validation slice, report test with them")
     ap.add_argument("--member-tta", help="ensemble: one TTA mode per member, comma-separated (evaluated instead of "
@@ -607,7 +615,7 @@ def main(argv: list[str] | None = None) -> int:
     data = resolve_data_dir(args.data)
     if data is None:
         ap.error("no dataset: pass --data DIR (or the Kaggle CSV) or set FER2013_DIR")
-    if args.card and not (args.choose_weights and args.split == "test"):
+    if args.card and not (args.choose_weights and args.split in ("public", "test")):
         ap.error("--card needs --choose-weights (weights chosen on the validation slice) and the test split")
     member_tta = None
     if args.member_tta:

@@ -335,12 +335,13 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
 def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
     """Predict every test image; writes per-item predictions (keys, labels, scores) to spec['preds']."""
     from ferry.data import load_folder
+    from ferry.splits import pick_test_split
     from ferry.stats import Z95, Z98, classification_summary, per_class_recall_ci, wilson_ci
     from ferry_robot import LABELS
     from ferry_robot.preprocess import Preprocess
     from profiles.evaluate import OnnxPredictor, load_predictor, predict
 
-    data = load_folder(spec["data"], subdirs=("test",), progress=False)
+    data = pick_test_split(load_folder(spec["data"], subdirs=("test",), progress=False), "public")
     cores = spec["cores"]
     if spec["kind"] == "onnx":
         pred = OnnxPredictor(Path(spec["path"]), Preprocess.from_dict(spec["preprocessing"]), spec["labels"], cores,
@@ -368,7 +369,7 @@ def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
                         for name, r in zip(LABELS, per_class_recall_ci(cm, Z98))}
     out["data"] = str(spec["data"])
     out["data_hash"] = data.content_hash
-    out["split"] = "test (every image under DATA/test/)"
+    out["split"] = "PublicTest (DATA/test/ images with that prefix, or none: ferry.splits.pick_test_split)"
     out["wall_s"] = wall
     out["scores_are"] = spec.get("output_kind", "logits")
     out["tta"] = spec.get("tta", "none")

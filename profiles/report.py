@@ -226,7 +226,7 @@ def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any
         f"# Profile `{p['name']}` — {report['created']}",
         "",
         f"Command: `{report.get('command')}`  ",
-        f"Data: `{report.get('data')}` (test split: every image under `test/`)  ",
+        f"Data: `{report.get('data')}` (test split: PublicTest, the `test/` images with that file prefix)  ",
         f"Host: {host['cpu']}, ISA {', '.join(host['isa']) or '-'}, {host['cpu_count']} CPUs; measurements pinned to "
         f"{p['cpu']['cores']} core(s) with `intra_op_num_threads={p['cpu']['cores']}`  ",
         f"Target: {p['cpu']['model']}; ISA assumed {p['cpu']['isa_required']}, absent {p['cpu']['isa_absent']}; "

@@ -43,6 +43,31 @@ def test_split_comes_from_file_name_prefix(tmp_path: Path) -> None:
     assert data.SPLITS[d.splits[i]] == "PrivateTest"
 
 
+def test_one_definition_of_the_test_split_for_training_and_evaluation(tmp_path: Path) -> None:
+    """PublicTest by file prefix for prepare() and for evaluation alike; a PrivateTest face under test/ is in neither
+    (it is --split private); a folder of only PrivateTest faces is refused with the split it holds, not scored as
+    zero images."""
+    from ferry.splits import DataConfig, pick_test_split, prepare
+    from ferry_robot.preprocess import Preprocess
+    from profiles.evaluate import EvaluateError, load_test_split
+
+    root = write_kaggle_folder(tmp_path / "fer")
+    f = next((root / "test" / "happy").iterdir())
+    f.rename(f.with_name("PrivateTest_77.jpg"))
+    public = load_test_split(root)
+    prep = prepare(DataConfig(source=str(root)), Preprocess())
+    assert sorted(public.keys) == sorted(prep.test_keys) and "test/happy/PrivateTest_77.jpg" not in public.keys
+    assert list(load_test_split(root, "private").keys) == ["test/happy/PrivateTest_77.jpg"]
+    only_private = tmp_path / "private"
+    write_kaggle_folder(only_private, per_class={c: 0 for c in LABELS})
+    for g in sorted((only_private / "test").rglob("*.jpg")):
+        g.rename(g.with_name(g.name.replace("PublicTest_", "PrivateTest_")))
+    with pytest.raises(EvaluateError, match=r"no PublicTest faces.*PrivateTest.*pass --split private"):
+        load_test_split(only_private)
+    with pytest.raises(data.DataError, match="one of"):
+        pick_test_split(public, "val")
+
+
 def test_corrupt_image_is_skipped_and_counted_then_an_error_past_the_limit(tmp_path: Path) -> None:
     root = write_kaggle_folder(tmp_path / "fer")
     (root / "train" / "fear" / "Training_999999.jpg").write_bytes(b"not a jpeg")
