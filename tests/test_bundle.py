@@ -300,10 +300,15 @@ def test_the_reader_refuses_a_bundle_whose_computation_differs(bundles, tmp_path
         _edit(b, lambda m: m["input"].__setitem__("scale", 1e-300))
     elif case == "std_changed":
         _edit(b, lambda m: m["input"].__setitem__("std", [v * 3 for v in m["input"]["std"]]))
-    elif case == "model_swapped":
-        other = json.loads((bundles["best"] / "manifest.json").read_text())
-        assert other["model"]["sha256"] != json.loads((b / "manifest.json").read_text())["model"]["sha256"]
-        (b / "model.onnx").write_bytes((bundles["best"] / "model.onnx").read_bytes())
+    elif case == "model_swapped":  # another valid model of the same graph: its largest weight tensor negated
+        import numpy as np
+        import onnx
+        from onnx import numpy_helper
+
+        g = onnx.load(str(b / "model.onnx"))
+        w = max(g.graph.initializer, key=lambda t: int(np.prod(t.dims)))
+        w.CopyFrom(numpy_helper.from_array(-numpy_helper.to_array(w), w.name))
+        onnx.save(g, str(b / "model.onnx"))
         _edit(b, lambda m: _rehash(b, m, ("model",)))
     elif case == "model_not_onnx":
         (b / "model.onnx").write_bytes(b"not an onnx model" * 100)

@@ -207,6 +207,27 @@ def test_ensemble_card_is_a_teacher_and_its_members_are_verified(tmp_path: Path)
         TeacherSignal.from_card(card)
 
 
+@pytest.mark.parametrize("kind", ["member is a FIFO", "member is a /dev/zero link", "card is a FIFO"])
+def test_a_card_or_member_that_is_not_a_regular_file_is_refused_at_once(tmp_path: Path, kind: str) -> None:
+    """Hashing a FIFO member blocked forever and a /dev/zero member read without end; both are refused before any
+    byte is read, as is a card that is a FIFO."""
+    import os
+
+    from optimize.kd import TeacherError
+
+    special = tmp_path / "m.safetensors"
+    os.symlink("/dev/zero", special) if "zero" in kind else os.mkfifo(special)
+    card = tmp_path / "x.ensemble.json"
+    if kind == "card is a FIFO":
+        special.unlink()
+        os.mkfifo(card)
+    else:
+        card.write_text(json.dumps({"members": [{"path": special.name, "sha256": "0" * 64}], "weights": [1],
+                                    "tta": "none"}))
+    with pytest.raises(TeacherError, match="not a regular file"):
+        TeacherSignal.from_card(card)
+
+
 @pytest.mark.slow
 def test_distill_stage_end_to_end_on_the_embedded_default(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Cached KD produces a student artifact whose lineage names the teacher."""

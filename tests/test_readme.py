@@ -34,7 +34,8 @@ def _sessions() -> dict[str, str | None]:
 def _commands() -> list[str]:
     """Every command line the README shows (code blocks, with line continuations joined, and inline spans)."""
     cmds = []
-    for block in re.findall(r"```(?:bash|sh)?\n(.*?)```", README, re.S):
+    blocks = re.findall(r"^```([A-Za-z]*)\n(.*?)^```", README, re.S | re.M)  # fences at a line start, in pairs
+    for block in (text for lang, text in blocks if lang in ("", "bash", "sh")):
         for line in block.replace("\\\n", " ").splitlines():
             for part in re.split(r"&&|\|\|?|;", line.split("#")[0]):
                 part = part.strip().strip("()")
