@@ -3,6 +3,10 @@
     FER2013_DIR=../shared/data/fer2013 python benchmarks/bench_ablation.py --trials base crop mixup cutmix sgd
         [--out-root artifacts/ablation] [--report docs/bench/ablation.md] [--set loop.bf16=true] [--report-only]
 
+A session that must stop mid-trial keeps the state in git: ``--save-state`` copies each trial's ``work/`` folder
+(resume state, best checkpoint; each file < 25 MB) to ``models/reference/ablation/<trial>/work/``, and the next run
+copies it back into an out folder that has none, so a clean clone continues where the last session stopped.
+
 Every trial is ``python -m optimize.teacher --config recipes/teacher_ablation_w32.toml --set ...`` into its own folder,
 so it checkpoints every epoch and a rerun of this command continues each unfinished trial where it stopped (across
 sessions). Trials run one after the other: each must have the cores to itself. When a trial has finished, its best
@@ -17,6 +21,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -35,10 +40,44 @@ TRIALS: dict[str, tuple[str, list[str]]] = {
             ["loop.optimizer=\"sgd\"", "loop.lr=0.01", "loop.weight_decay=5e-4"]),
 }
 RECIPE = REPO / "recipes" / "teacher_ablation_w32.toml"
+COMMITTED = REPO / "models" / "reference" / "ablation"  # trials' state between sessions (resume + best)
+STATE_FILES = ("resume.safetensors", "best.safetensors")
 TTAS = ("none", "flip", "tencrop")
 
 
+def _state_files(work: Path) -> list[Path]:
+    return [work / f for f in STATE_FILES if (work / f).is_file()] + sorted(work.glob("resume.e*.part*.safetensors"))
+
+
+def restore_state(name: str, out_root: Path) -> None:
+    """Copy a trial's committed state into its out folder when that has none (a clean clone, a new session)."""
+    src, dst = COMMITTED / name / "work", out_root / name / "work"
+    if (dst / "resume.safetensors").exists() or not (src / "resume.safetensors").exists():
+        return
+    dst.mkdir(parents=True, exist_ok=True)
+    for f in _state_files(src):
+        shutil.copy2(f, dst / f.name)
+    print(f"trial {name}: continuing from the committed state in {src}", flush=True)
+
+
+def save_state(name: str, out_root: Path) -> None:
+    """Copy a trial's current state to the committed folder (then ``git add models/reference/ablation``)."""
+    src, dst = out_root / name / "work", COMMITTED / name / "work"
+    files = _state_files(src)
+    if not files:
+        return
+    if dst.exists():
+        shutil.rmtree(dst)
+    dst.mkdir(parents=True)
+    for f in files:
+        if f.stat().st_size >= 25_000_000:
+            raise SystemExit(f"{f}: {f.stat().st_size} bytes, over what may be committed (25 MB)")
+        shutil.copy2(f, dst / f.name)
+    print(f"trial {name}: state saved to {dst} ({', '.join(f.name for f in files)})")
+
+
 def run_trial(name: str, out_root: Path, extra: list[str]) -> int:
+    restore_state(name, out_root)
     cmd = [sys.executable, "-m", "optimize.teacher", "--config", str(RECIPE), "--out", str(out_root / name),
            "--set", f"name=\"fer_vgg_w32.ablation.{name}\""]
     for s in TRIALS[name][1] + extra:
@@ -150,7 +189,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", type=Path, default=REPO / "docs" / "bench" / "ablation.md")
     ap.add_argument("--set", action="append", default=[], help="extra override for every trial (e.g. loop.bf16=true)")
     ap.add_argument("--report-only", action="store_true", help="score what has finished, train nothing")
+    ap.add_argument("--save-state", action="store_true",
+                    help="copy each trial's resume state and best checkpoint to models/reference/ablation (commit "
+                         "them at a session's end), train nothing")
     args = ap.parse_args(argv)
+    if args.save_state:
+        for name in args.trials:
+            save_state(name, args.out_root)
+        return 0
     if not args.report_only:
         for name in args.trials:
             rc = run_trial(name, args.out_root, args.set)

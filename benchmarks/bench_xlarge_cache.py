@@ -10,8 +10,11 @@ import argparse
 import json
 import resource
 import tempfile
+import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the stages run from the checkout
 
 import numpy as np
 import torch
@@ -20,7 +23,7 @@ from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from models.artifact import Artifact
 from optimize import augment
-from optimize.kd import LogitCache
+from optimize.kd import LogitCache, TeacherSignal
 from ferry.hostinfo import hardware
 
 
@@ -51,7 +54,8 @@ def main() -> None:
         build_s = time.perf_counter() - t0
         x = np.random.default_rng(0).integers(0, 256, (args.n, 48, 48), dtype=np.uint8)
         t = time.perf_counter()
-        cache = LogitCache.build([art], x, "bench", augment.AugConfig(), 0, 1, tmp / "cache")
+        cache = LogitCache.build(TeacherSignal.of([art]), x, augment.AugConfig(), 0, 1, tmp / "cache",
+                                 threads=args.threads)
         cache_s = time.perf_counter() - t
         assert cache.logits(0).shape == (args.n, 7) and torch.isfinite(cache.logits(0)).all()
         print(json.dumps({"arch": args.arch, "params": params, "checkpoint_bytes": f.stat().st_size,
