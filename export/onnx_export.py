@@ -31,6 +31,7 @@ from torch import nn
 
 from ferry import config as cfgio
 from ferry.data import SPLITS, load, resolve_data_dir
+from ferry.splits import draw_faces
 from ferry.hostinfo import hardware
 from ferry.io import sha256_file
 from ferry.ort import session
@@ -107,10 +108,7 @@ def real_faces(source: str, split: str, n: int, seed: int = 0, exclude: np.ndarr
     data = load(path).split(split)
     if len(data) == 0:
         raise FaceError(f"{path}: split {split!r} has no images")
-    idx = np.random.default_rng(seed).permutation(len(data))
-    if exclude is not None:
-        idx = idx[~np.isin(idx, exclude)]
-    return data.images[np.sort(idx[:n])]
+    return draw_faces(data.images, n, seed, exclude)
 
 
 def run_onnx(sess: Any, x: np.ndarray, batch_size: int = 256) -> np.ndarray:

@@ -35,6 +35,7 @@ from export.onnx_export import (INPUT_NAME, OUTPUT_NAME, FaceError, read_metadat
 from ferry import config as cfgio
 from ferry import hostinfo
 from ferry.ort import session
+from ferry.splits import draw_faces
 from ferry_robot.preprocess import Preprocess
 from models.artifact import Artifact
 
@@ -218,10 +219,12 @@ def node_sensitivity(float_path: Path, qdq_path: Path, x: np.ndarray, work: Path
 
 # ------------------------------------------------------------------------------------------------ the stage
 def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_faces: np.ndarray | None = None,
-             eval_faces: np.ndarray | None = None) -> Artifact:
+             eval_faces: np.ndarray | None = None, pool: np.ndarray | None = None) -> Artifact:
     """Quantize the ONNX fp32 artifact ``src`` to int8 (QDQ) in ``out_dir``; returns the int8 Artifact.
 
-    ``calib_faces`` / ``eval_faces``: uint8 crops (N, h, w); default: disjoint draws of FER2013 Training faces."""
+    ``calib_faces`` / ``eval_faces``: uint8 crops (N, h, w); default: disjoint draws (by ``cfg.seed``) from ``pool``
+    — training faces the caller already holds (the pipeline's prepared split) — or, without one, from FER2013's
+    Training split read from ``calib_source``."""
     from onnxruntime.quantization import quant_pre_process
 
     if src.stage != "onnx":
@@ -231,7 +234,8 @@ def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_f
     pre = Preprocess.from_dict(src.preprocessing)
     if calib_faces is None or eval_faces is None:
         n_all = cfg.calib_n + max(cfg.sensitivity_n, 0)
-        pool = real_faces(cfg.calib_source, "Training", n_all + cfg.eval_n, seed=cfg.seed)
+        pool = (real_faces(cfg.calib_source, "Training", n_all + cfg.eval_n, seed=cfg.seed) if pool is None
+                else draw_faces(pool, n_all + cfg.eval_n, seed=cfg.seed))
         perm = np.random.default_rng(cfg.seed + 1).permutation(len(pool))
         calib_faces = pool[perm[:cfg.calib_n]] if calib_faces is None else calib_faces
         eval_faces = pool[perm[n_all:]] if eval_faces is None else eval_faces

@@ -36,6 +36,15 @@ def pick_test_split(data: FerData, name: str = "public") -> FerData:
     return out
 
 
+def draw_faces(images: np.ndarray, n: int, seed: int = 0, exclude: np.ndarray | None = None) -> np.ndarray:
+    """``n`` of ``images`` drawn without replacement by ``seed``, in their original order (``exclude``: indices to
+    skip): the parity, calibration and agreement faces of export and quantize, from a split or a prepared slice."""
+    idx = np.random.default_rng(seed).permutation(len(images))
+    if exclude is not None:
+        idx = idx[~np.isin(idx, exclude)]
+    return images[np.sort(idx[:n])]
+
+
 @dataclass(frozen=True)
 class DataConfig:
     source: str = ""  # FER2013 folder or CSV; "" = $FER2013_DIR, else the embedded default

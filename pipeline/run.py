@@ -4,6 +4,10 @@ teacher (trained when the recipe's teacher checkpoint is missing) → distill �
 Every stage writes its file and Artifact record under ``out_dir/<stage>/``; a rerun resumes training where it
 stopped and skips stages whose output already exists for the same input.
 
+The data is read and split once (``ferry.splits.prepare_source``) and handed to every stage: the teacher (when its
+``[data]`` is distill's), distill, prune, and the faces of export's parity check and of quantize's calibration and
+agreement sets (drawn from the training slice, unless the recipe names another source for them).
+
 The whole recipe is typed and checked when it loads — every stage table, ``[prune]``, ``[export]`` and
 ``[quantize]`` included — so a typo or a wrong type is reported before anything trains. An empty data source in
 a later stage's table (``[prune.data] source``, ``[export] parity_source``, ``[quantize] calib_source``) and
@@ -32,7 +36,7 @@ from export.quantize import QuantizationError, QuantizeConfig, quantize
 from ferry import config as cfgio
 from ferry.data import DataError, resolve_data_dir
 from ferry.io import Busy, folder_lock
-from ferry.splits import prepare_source, resolve_source
+from ferry.splits import draw_faces, prepare_source, resized, resolve_source
 from models import ensemble as ensemble_card
 from models.artifact import Artifact, ArtifactError
 from models.checkpoint import CheckpointError
@@ -134,6 +138,13 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
     # resolve the data once (loud banner when it is the embedded default) and hand it to every stage
     source, _embedded = resolve_source(recipe.distill.data)
     recipe = recipe.with_data(str(source))
+    held: list = []
+
+    def prepared():  # the splits, read and prepared once, at the source's size, for every stage that needs faces
+        if not held:
+            held.append(prepare_source(recipe.distill.data))
+        return held[0]
+
     tck = Path(recipe.teacher_checkpoint) if recipe.teacher_checkpoint else None
     teacher: Artifact | TeacherSignal | None = None  # what pruning recovery learns from
     if tck is not None and ensemble_card.is_card(tck):  # an ensemble card teaches; its member 0 heads the lineage
@@ -151,24 +162,29 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
                                "train_teacher_if_missing = true in the recipe to train [teacher] into it")
         if tck is not None:
             log.warning("pipeline: teacher checkpoint %s not found: training [teacher] %s", tck, recipe.teacher.name)
-        arts["teacher"] = train_teacher(recipe.teacher, out / "teacher")
+        same = recipe.teacher.data == recipe.distill.data
+        arts["teacher"] = train_teacher(recipe.teacher, out / "teacher", prepared=resized(
+            prepared(), recipe.teacher.model.preprocess()) if same else None)
     last = arts["teacher"]
     prune_cfg, export_cfg, quantize_cfg = stage_configs(recipe, str(source))
-    needs = [s for s in ("distill", "prune") if s in recipe.stages]
-    prepared = prepare_source(recipe.distill.data) if needs else None  # the splits, once, at the source size
     if "distill" in recipe.stages:
-        last = arts["distill"] = distill(last, recipe.distill, out / "student", prepared=prepared)
+        last = arts["distill"] = distill(last, recipe.distill, out / "student", prepared=prepared())
     if "prune" in recipe.stages:
         if isinstance(teacher, TeacherSignal):
             teacher = replace(teacher, tta=(prune_cfg.teacher_tta,) * len(teacher.members)
                               if prune_cfg.teacher_tta else teacher.tta)
-        same = prepared is not None and prune_cfg.data == recipe.distill.data
+        same = prune_cfg.data == recipe.distill.data
         last = arts["prune"] = prune(last, prune_cfg, out / "pruned", teacher=teacher or arts["teacher"],
-                                     prepared=prepared if same else None)
+                                     prepared=prepared() if same else None)
+    # export's parity faces and quantize's calibration / agreement faces: the training slice of the same split
+    # (unless the recipe names another source for them)
     if "export" in recipe.stages:
-        last = arts["export"] = export(last, export_cfg, out / "onnx")
+        faces = (draw_faces(prepared().train_x, export_cfg.parity_n) if export_cfg.parity_source == str(source)
+                 else None)
+        last = arts["export"] = export(last, export_cfg, out / "onnx", faces=faces)
     if "quantize" in recipe.stages:
-        last = arts["quantize"] = quantize(last, quantize_cfg, out / "int8")
+        pool = prepared().train_x if quantize_cfg.calib_source == str(source) else None
+        last = arts["quantize"] = quantize(last, quantize_cfg, out / "int8", pool=pool)
     summary = {k: {"path": str(a.path), "sha256": a.sha256[:12],
                    "test_accuracy": a.metrics.get("test", {}).get("accuracy")} for k, a in arts.items()}
     log.info("pipeline: done: %s", json.dumps(summary))
