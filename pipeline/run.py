@@ -179,8 +179,8 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
     # export's parity faces and quantize's calibration / agreement faces: the training slice of the same split
     # (unless the recipe names another source for them)
     if "export" in recipe.stages:
-        faces = (draw_faces(prepared().train_x, export_cfg.parity_n) if export_cfg.parity_source == str(source)
-                 else None)
+        ours = export_cfg.parity_source == str(source) and export_cfg.parity_split == "Training"
+        faces = draw_faces(prepared().train_x, export_cfg.parity_n) if ours else None
         last = arts["export"] = export(last, export_cfg, out / "onnx", faces=faces)
     if "quantize" in recipe.stages:
         pool = prepared().train_x if quantize_cfg.calib_source == str(source) else None
