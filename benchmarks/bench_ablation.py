@@ -153,7 +153,7 @@ def score(out_root: Path, names: list[str]) -> dict:
 def write_report(rows: dict, path: Path, host: dict) -> None:
     L = ["# Teacher-recipe ablations (issue 20)", "",
          f"`FER2013_DIR=../shared/data/fer2013 python benchmarks/bench_ablation.py --trials {' '.join(rows)}` — "
-         f"{datetime.date.today().isoformat()}, {host.get('cpu')}, ISA flags: {host.get('isa')}; "
+         f"{datetime.date.today().isoformat()}, {host.get('cpu')}, ISA flags: {' '.join(host.get('isa') or [])}; "
          "`recipes/teacher_ablation_w32.toml` (w32 VGG, 30 epochs, seed 0, fp32, 2 threads) with one change per trial. "
          "Best epoch by the validation slice (2,834 Training faces); PublicTest n = 3,589, 98 % Wilson CI; "
          "Δ vs base is paired on the same faces (McNemar exact p).", "",
@@ -169,7 +169,7 @@ def write_report(rows: dict, path: Path, host: dict) -> None:
         ci = f" [{100 * tc['ci98'][0]:.2f}, {100 * tc['ci98'][1]:.2f}]" if tc else ""
         d = tc.get("vs_base") if tc else None
         delta = f"{100 * d['diff']:+.2f} pt ({d['mcnemar_p']:.2g})" if d else "—"
-        epochs = f"{r.get('epochs_done', 0)}/30" + ("" if r.get("finished") else " (running)")
+        epochs = f"{r.get('epochs_done', 0)}/30" + ("" if r.get("finished") else " (unfinished: resumes)")
         bv = f"{r['best_val']:.4f} ({r['best_epoch']})" if r.get("best_val") is not None else "—"
         ips = f"{r['img_per_s']:.0f}" if r.get("img_per_s") else "—"
         L.append(f"| {name} | {r['what']} | {epochs} | {bv} | {acc('none')} | {acc('flip')} | {acc('tencrop')}{ci} "
