@@ -45,15 +45,16 @@ def choose(report: dict[str, Any], which: str | None = None) -> dict[str, Any]:
         return hits[0]
     # the profile chose it (profiles.gate.best: highest CI lower bound, then smallest, then fastest); release only
     # reads that choice, and still refuses it unless its record says it passed
-    rc = report.get("release_candidate") or {}
-    chosen = next((r for r in recs if r["sha256"] == rc.get("sha256") and r["verdict"]["verdict"] == "pass"), None)
-    if chosen is None and rc and any(r["verdict"]["verdict"] == "pass" for r in recs):
-        raise ReleaseError(f"the report's release_candidate {rc.get('name')!r} is not a passing record of it; "
-                           "rerun `nox -s profile`, or pick one with --artifact")
-    if chosen is None:
+    passing = [r for r in recs if r["verdict"]["verdict"] == "pass"]
+    if not passing:
         lines = [f"{r['name']}: {r['verdict']['summary']}" for r in recs]
         raise ReleaseError("no artifact passed profile {!r}; nothing to release:\n  ".format(report["profile"]["name"])
                            + "\n  ".join(lines))
+    rc = report.get("release_candidate") or {}
+    chosen = next((r for r in passing if r["sha256"] == rc.get("sha256")), None)
+    if chosen is None:
+        raise ReleaseError(f"the report's release_candidate {rc.get('name')!r} is not one of its passing records; "
+                           "rerun `nox -s profile`, or pick one with --artifact")
     return chosen
 
 

@@ -138,6 +138,9 @@ def test_release_refuses_failing_and_unknown(bundles, profiled, tmp_path):
     rep = json.loads(bundles["report"].read_text())
     with pytest.raises(ReleaseError, match="matches 0"):
         choose(rep, "nope")
+    for rc in (None, {"name": "forged", "sha256": "0" * 64}):  # release reads the profile's choice, never guesses
+        with pytest.raises(ReleaseError, match="is not one of its passing records"):
+            choose({**rep, "release_candidate": rc})
     for r in rep["artifacts"]:
         r["verdict"] = {"verdict": "fail", "summary": "fail: x"}
     with pytest.raises(ReleaseError, match="no artifact passed"):
