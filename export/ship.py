@@ -276,12 +276,16 @@ def _one_line(stderr: str) -> str:
     return "; ".join(ours or lines) or "no message"
 
 
+def _local_env() -> dict[str, str]:
+    """The environment of the receiver script for a local DEST: this Python reads with this checkout's runtime."""
+    here = str(Path(ferry_robot.__file__).resolve().parents[1])
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
+
+
 def _remote(target: Target, cfg: ShipConfig, *args: str) -> dict[str, Any]:
     if target.host is None:
         cmd = ["sh", "-c", REMOTE_SH, "ferry-ship", *args]
-        here = str(Path(ferry_robot.__file__).resolve().parents[1])  # this Python reads with this checkout's runtime
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
-        proc = _run(cmd, cfg, f"{args[0]} at {target}", env=env)
+        proc = _run(cmd, cfg, f"{args[0]} at {target}", env=_local_env())
     else:
         remote = "sh -s -- " + " ".join(shlex.quote(a) for a in args)
         cmd = ["ssh", *cfg.ssh_opts(), "--", target.host, remote]
@@ -313,8 +317,7 @@ def _holding(target: Target, cfg: ShipConfig, create: bool | None) -> Iterator[d
     make a missing DEST (True), refuse it as bad input (False), or as "nothing shipped there" (None)."""
     args = ["hold", target.path, {True: "1", False: "0", None: "x"}[create], str(int(cfg.lock_wait_s))]
     if target.host is None:
-        here = str(Path(ferry_robot.__file__).resolve().parents[1])
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
+        env = _local_env()
         cmd = ["sh", "-c", REMOTE_SH, "ferry-ship", *args]
     else:
         env = None
