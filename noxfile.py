@@ -69,7 +69,7 @@ def robot38(session: nox.Session) -> None:
         site = session.run("python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])",
                            silent=True).strip()
         (Path(site) / "debian-ros.pth").write_text(str(DEBIAN_DIST) + "\n")
-    session.run("python", "tests/robot38_check.py", *session.posargs,
+    session.run("python", "tests/ferry_robot/robot38_check.py", *session.posargs,
                 env={"PYTHONHASHSEED": "0", "FERRY_ROBOT_INSTALLED": "1"})
 
 

@@ -131,9 +131,7 @@ def score(out_root: Path, names: list[str]) -> dict:
 
     from ferry import stats
     from ferry.splits import DataConfig, prepare
-    from ferry_robot import tta as tta_mod
-    from models import checkpoint
-    from optimize import trainer
+    from models.predict import load_predictor, predict
 
     rows: dict[str, dict] = {}
     data = None
@@ -151,17 +149,12 @@ def score(out_root: Path, names: list[str]) -> dict:
                    train_s=m["train_wall_s"], params=m["params"], macs=m["macs"],
                    val_curve=[round(h["val_acc"], 4) for h in m["history"]],
                    img_per_s=sorted(h["img_per_s"] for h in m["history"])[len(m["history"]) // 2])
-        model, card = checkpoint.load_model(ckpt)
-        from ferry_robot.preprocess import Preprocess
-        pre = Preprocess.from_dict(card["preprocessing"])
+        model = load_predictor(ckpt)
         if data is None:
-            data = prepare(DataConfig(), pre)
+            data = prepare(DataConfig(), model.preprocess)
         row["test"] = {}
         for mode in TTAS:
-            v = tta_mod.views(data.test_x, mode)
-            logits = tta_mod.merge(trainer.predict_logits(model, v.reshape(-1, *v.shape[2:]), pre),
-                                   tta_mod.N_VIEWS[mode])
-            pred = logits.argmax(1)
+            pred = predict(model, data.test_x, mode).argmax(1)
             preds[(name, mode)] = pred
             k, n = int((pred == data.test_y).sum()), len(pred)
             lo, hi = stats.wilson_ci(k, n)

@@ -28,7 +28,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ferry import stats  # noqa: E402
 from ferry.hostinfo import cpu_model_and_flags, isa  # noqa: E402
 from models import ensemble as ensemble_card  # noqa: E402
-from profiles import evaluate as ev  # noqa: E402
+from models.predict import load_predictor  # noqa: E402
+from profiles.cache import ProbCache  # noqa: E402
+from profiles.ensemble import ensemble_scores  # noqa: E402
+from profiles.evaluate import load_test_split  # noqa: E402
 
 
 def _spec(s: str) -> tuple[str, str | None]:
@@ -36,18 +39,18 @@ def _spec(s: str) -> tuple[str, str | None]:
     return path, tta or None
 
 
-def predictions(spec: str, images: np.ndarray, cache: ev.ProbCache, threads: int) -> tuple[np.ndarray, str, str]:
+def predictions(spec: str, images: np.ndarray, cache: ProbCache, threads: int) -> tuple[np.ndarray, str, str]:
     """(argmax per face, TTA used, description) of a model or ensemble card."""
     path, tta = _spec(spec)
     if ensemble_card.is_card(path):
         card = ensemble_card.read(path)
-        preds = [ev.load_predictor(p, threads) for p in card.members]
+        preds = [load_predictor(p, threads) for p in card.members]
         mode: Any = tta or (card.tta if isinstance(card.tta, str) else list(card.tta))
-        scores = ev.ensemble_scores(preds, images, mode, list(card.weights), desc=Path(path).name, cache=cache)
+        scores = ensemble_scores(preds, images, mode, list(card.weights), desc=Path(path).name, cache=cache)
         return scores.argmax(1), str(mode), f"ensemble of {len(preds)} (weights {list(card.weights)})"
-    pred = ev.load_predictor(path, threads)
+    pred = load_predictor(path, threads)
     mode = tta or getattr(pred, "tta", None) or "none"
-    scores = ev.ensemble_scores([pred], images, mode, desc=Path(path).name, cache=cache)
+    scores = ensemble_scores([pred], images, mode, desc=Path(path).name, cache=cache)
     return scores.argmax(1), mode, type(pred).__name__
 
 
@@ -60,11 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json-out", default="")
     ap.add_argument("--md-out", default="")
     args = ap.parse_args(argv)
-    test = ev.load_test_split(args.data)
+    test = load_test_split(args.data)
     images, y = test.images, test.labels
     from ferry.data import default_cache_dir
 
-    cache = ev.ProbCache(default_cache_dir() / "probs")
+    cache = ProbCache(default_cache_dir() / "probs")
     rows = []
     cand, cand_tta, cand_what = predictions(args.candidate, images, cache, args.threads)
     ok_c = cand == y

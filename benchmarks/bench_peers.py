@@ -240,7 +240,7 @@ def run_against(path: Path, images: np.ndarray, keys: np.ndarray, labels: np.nda
     if path.suffix == ".npz":
         return Preds.load(path), {"name": path.name, "stage": "predictions", "kind": "preds.npz", "path": str(path),
                                   "tta": "as measured"}, None
-    from profiles.evaluate import load_predictor, predict
+    from models.predict import load_predictor, predict
 
     info = describe_against(path)
     mode = tta if tta != "auto" else (info.get("declared_tta") or "none")

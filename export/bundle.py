@@ -31,6 +31,7 @@ from ferry_robot.bundle import FORMAT, MANIFEST, BundleError, load_bundle, valid
 from ferry_robot.detect import MODELS_DIR, YUNET_FILE, YUNET_SHA256, DetectConfig
 from ferry_robot.preprocess import Preprocess
 from models.artifact import Artifact
+from models.measurement import Measurement, ProfileReport
 
 MODEL_FILE = "model.onnx"
 DETECTOR_LICENSE = YUNET_FILE.rsplit(".", 1)[0] + ".LICENSE"
@@ -39,31 +40,32 @@ _ACC_KEYS = ("n", "correct", "accuracy", "ci95_low", "ci95_high", "ci98_low", "c
              "normal_ci95_high", "normal_ci98_low", "normal_ci98_high", "macro_f1")
 
 
-def _metrics(m: dict[str, Any]) -> dict[str, Any]:
-    acc = m["accuracy"]
-    lat = m["latency"]
-    out: dict[str, Any] = {k: acc[k] for k in _ACC_KEYS}
+def _metrics(m: Measurement) -> dict[str, Any]:
+    acc, face, frame = m.accuracy, m.latency.face, m.latency.frame
+    out: dict[str, Any] = {k: getattr(acc, k) for k in _ACC_KEYS}
     out.update({
         "ci_method": "Wilson score (ci95: z=1.96, ci98: z=2.33); normal_*: p ± z·sqrt(p(1-p)/n)",
-        "dataset": {"name": "FER2013", "split": "PublicTest (every image under test/<class>/)", "n": acc["n"],
-                    "layout": "test/<label>/<file>.jpg, 48x48 grayscale", "content_hash": acc.get("data_hash")},
+        "dataset": {"name": "FER2013", "split": "PublicTest (every image under test/<class>/)", "n": acc.n,
+                    "layout": "test/<label>/<file>.jpg, 48x48 grayscale", "content_hash": acc.data_hash},
         "decision": "argmax over the output; label = labels[argmax]",
-        "per_class_recall": {k: v["recall"] for k, v in acc["per_class"].items()},
-        "per_class": acc["per_class"],
-        "confusion": {"rows": "true label", "cols": "predicted label", "matrix": acc["confusion"]},
-        "size_bytes": m["size"]["bytes"], "size_mb": m["size"]["mb"], "size_mib": m["size"]["mib"],
-        "params": m.get("params"), "macs": m.get("macs"),
+        "per_class_recall": {k: v.recall for k, v in acc.per_class.items()},
+        "per_class": {k: v.to_dict() for k, v in acc.per_class.items()},
+        "confusion": {"rows": "true label", "cols": "predicted label", "matrix": acc.confusion},
+        "size_bytes": m.size.bytes, "size_mb": m.size.mb, "size_mib": m.size.mib,
+        "params": m.params, "macs": m.macs,
         "latency_ms": {
-            "face_batch1": {k: lat["face"][k] for k in ("runs", "median_ms", "p95_ms", "p99_ms")},
-            "frame": {k: lat["frame"][k] for k in ("faces", "runs", "median_ms", "p95_ms", "p99_ms")},
+            "face_batch1": {"runs": face.runs, "median_ms": face.median_ms, "p95_ms": face.p95_ms,
+                            "p99_ms": face.p99_ms},
+            "frame": {"faces": frame.faces, "runs": frame.runs, "median_ms": frame.median_ms, "p95_ms": frame.p95_ms,
+                      "p99_ms": frame.p99_ms},
             "what": "preprocessing of one crop (or N) + session.run, after warm-up",
-            "host": lat["host"], "runtime": lat["runtime"],
+            "host": m.latency.host.to_dict(), "runtime": m.latency.runtime,
         },
-        "rss_peak_mb": m["rss_peak_mb"],
+        "rss_peak_mb": m.rss_peak_mb,
     })
-    for key in ("vs_teacher", "vs_parent"):
-        if m.get(key):
-            out[key] = m[key]
+    for key, pair in (("vs_teacher", m.vs_teacher), ("vs_parent", m.vs_parent)):
+        if pair:
+            out[key] = pair.to_dict()
     return out
 
 
@@ -78,7 +80,7 @@ def detector_block(detector_path: Path, cfg: DetectConfig = DetectConfig()) -> d
             "license": "MIT per the OpenCV Zoo model card; the zoo repository is Apache-2.0 (text in license_file)"}
 
 
-def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any], model_path: Path,
+def manifest_for(art: Artifact, measured: Measurement, report: ProfileReport, model_path: Path,
                  name: str | None = None, tta: str = "none", detector: dict[str, Any] | None = None
                  ) -> dict[str, Any]:
     """The manifest dict for ``art`` (already measured and gated in ``report``); validated before it is returned.
@@ -87,29 +89,30 @@ def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
     :func:`detector_block` of the bundle's detector file (None: no detector block)."""
     tta_mod.check_mode(tta)
     pre = Preprocess.from_dict(art.preprocessing)
-    io = measured["io"]
-    inp = pre.to_manifest(io["input"])
+    io = measured.io
+    inp = pre.to_manifest(io.input)
     inp["interpolation_cv2"] = _CV2_NAMES[pre.interpolation]
     inp["recipe"] = ("gray = crop if 1 channel else cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY); "
                      "img = gray if gray.shape == (h, w) else cv2.resize(gray, (w, h), interpolation=interpolation_cv2)"
                      "; x[c] = (float32(img) * scale - mean[c]) / std[c] for each of the shape[1] channels "
                      "(gray3: the same gray image in all three); stack as N x C x h x w float32")
-    prof = report["profile"]
-    verdict = measured["verdict"]
+    prof = report.profile
+    verdict = measured.verdict
     lineage = [dict(e) for e in art.lineage] + [{"name": art.name, "stage": art.stage, "sha256": art.sha256}]
     m = {
         "format": FORMAT,
         "name": name or art.name,
-        "created": report["created"],
+        "created": report.created,
         "model": {"file": MODEL_FILE, "sha256": sha256_file(model_path), "size_bytes": model_path.stat().st_size,
-                  "opset": io.get("opset"), "runtime": "onnxruntime (CPUExecutionProvider)"},
+                  "opset": io.opset, "runtime": "onnxruntime (CPUExecutionProvider)"},
         "input": inp,
-        "output": {"name": io["output"], "kind": io["output_kind"], "shape": [-1, len(measured["labels"])]},
-        "labels": list(measured["labels"]),
+        "output": {"name": io.output, "kind": io.output_kind, "shape": [-1, len(measured.labels)]},
+        "labels": list(measured.labels),
         "tta": {"mode": tta, "merge": tta_mod.MERGE},
         "metrics": _metrics(measured),
         "profile": {"name": prof["name"], "file": prof.get("file"), "sha256": prof.get("sha256"),
-                    "verdict": verdict["verdict"], "checks": verdict["checks"], "warnings": verdict["warnings"],
+                    "verdict": "pass" if verdict.passed else "fail", "checks": [c.to_dict() for c in verdict.checks],
+                    "warnings": list(verdict.warnings),
                     "limits": {k: prof[k] for k in ("cpu", "budget", "latency", "accuracy")}},
         "lineage": lineage,
         "runtime": {"name": "ferry-robot", "version": ferry_robot.__version__},  # the runtime it was checked with
@@ -122,7 +125,7 @@ def manifest_for(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
     return m
 
 
-def reference_inputs(report: dict[str, Any], pre: Preprocess, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def reference_inputs(report: ProfileReport, pre: Preprocess, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """The self-test's inputs: ``n`` faces at the model's size — PublicTest faces of every class (the report's data
     set), or drawn faces when the report was measured on the embedded default — and a 320x240 frame with three of
     them pasted in, for the detector."""
@@ -130,8 +133,8 @@ def reference_inputs(report: dict[str, Any], pre: Preprocess, n: int = 8) -> tup
     from ferry.data import load
     from ferry_robot.compose import compose_frame
 
-    data = report.get("data")
-    if data and not report.get("embedded_default") and Path(data).exists():
+    data = report.data
+    if data and not report.embedded_default and Path(data).exists():
         test = load(data).split("PublicTest")
         order = np.argsort(test.keys, kind="stable")
         picks = [next(i for i in order if test.labels[i] == c) for c in range(len(LABELS))]
@@ -185,7 +188,7 @@ def check_loadable(bundle_dir: str) -> None:
         raise BundleError(f"{bundle_dir}: the robot could not load this bundle: {'; '.join(problems)}")
 
 
-def write_bundle(art: Artifact, measured: dict[str, Any], report: dict[str, Any], out_dir: str | Path,
+def write_bundle(art: Artifact, measured: Measurement, report: ProfileReport, out_dir: str | Path,
                  name: str | None = None, tta: str = "none", detector: DetectConfig | None = DetectConfig(),
                  crop: dict[str, Any] | None = None) -> Path:
     """Write ``out_dir/{model.onnx, <detector>.onnx, <detector>.LICENSE, manifest.json}`` atomically; returns
@@ -198,11 +201,11 @@ def write_bundle(art: Artifact, measured: dict[str, Any], report: dict[str, Any]
     out_dir = Path(out_dir).resolve()
     if art.path.suffix != ".onnx":
         raise BundleError(f"{art.path}: only ONNX artifacts can be released (stage {art.stage!r}); export it first")
-    if measured["sha256"] != art.sha256:
-        raise BundleError(f"{art.path}: the report measured sha256 {measured['sha256'][:12]}, the artifact is "
+    if measured.sha256 != art.sha256:
+        raise BundleError(f"{art.path}: the report measured sha256 {measured.sha256[:12]}, the artifact is "
                           f"{art.sha256[:12]}; rerun the profile")
-    if measured["size"]["files"] != [art.path.name]:
-        raise BundleError(f"{art.path}: uses ONNX external data {measured['size']['files'][1:]}; a bundle holds one "
+    if measured.size.files != [art.path.name]:
+        raise BundleError(f"{art.path}: uses ONNX external data {measured.size.files[1:]}; a bundle holds one "
                           f"model.onnx — re-export without external data")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out_dir.name}-", dir=out_dir.parent))

@@ -39,6 +39,7 @@ from ferry_robot import LABELS
 from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from models.artifact import Artifact
+from models.predict import OnnxPredictor, TorchPredictor
 
 log = logging.getLogger(__name__)
 
@@ -109,11 +110,6 @@ def real_faces(source: str, split: str, n: int, seed: int = 0, exclude: np.ndarr
     if len(data) == 0:
         raise FaceError(f"{path}: split {split!r} has no images")
     return draw_faces(data.images, n, seed, exclude)
-
-
-def run_onnx(sess: Any, x: np.ndarray, batch_size: int = 256) -> np.ndarray:
-    out = [sess.run([OUTPUT_NAME], {INPUT_NAME: x[i:i + batch_size]})[0] for i in range(0, len(x), batch_size)]
-    return np.concatenate(out) if out else np.zeros((0, len(LABELS)), np.float32)
 
 
 def tensor_bytes(model: onnx.ModelProto) -> int:
@@ -190,11 +186,10 @@ def torch_to_onnx(model: nn.Module, pre: Preprocess, path: Path, opset: int = 17
         torch.onnx.export(model, (example,), str(path), dynamo=dynamo, **kw)
 
 
-def check_parity(model: nn.Module, onnx_path: str | Path, x: np.ndarray, atol: float = 1e-4,
+def check_parity(model: nn.Module, onnx_path: str | Path, pre: Preprocess, x: np.ndarray, atol: float = 1e-4,
                  min_agreement: float = 0.999) -> dict[str, Any]:
-    """Compare torch and ONNX Runtime on the float32 inputs ``x`` (N, C, H, W); raise :class:`ParityError`
-    listing every failed check, else return the report."""
-    model = model.eval()
+    """Compare torch and ONNX Runtime (``models.predict``'s two predictors) on the same normalised float32 inputs
+    ``x`` (N, C, H, W); raise :class:`ParityError` listing every failed check, else return the report."""
     sess = session(onnx_path)
     v: list[str] = []
     ins, outs = sess.get_inputs(), sess.get_outputs()
@@ -206,10 +201,10 @@ def check_parity(model: nn.Module, onnx_path: str | Path, x: np.ndarray, atol: f
         v.append(f"batch dimension of {ins[0].name} is fixed ({ins[0].shape[0]}), expected dynamic")
     if v:
         raise ParityError(onnx_path, v, {})
-    with torch.no_grad():
-        ref = model(torch.from_numpy(x)).float().numpy()
-    got = run_onnx(sess, x)
-    one = sess.run([OUTPUT_NAME], {INPUT_NAME: x[:1]})[0]
+    runtime = OnnxPredictor(onnx_path, pre, session=sess)
+    ref = TorchPredictor(model, pre).batch_scores(x)
+    got = runtime.batch_scores(x)
+    one = runtime.scores(x[:1])
     report: dict[str, Any] = {"n": int(len(x)), "atol": atol, "min_agreement": min_agreement}
     if got.shape != ref.shape:
         v.append(f"ONNX output shape {got.shape} != torch {ref.shape}")
@@ -260,7 +255,7 @@ def export(src: Artifact, cfg: ExportConfig, out_dir: str | Path, *, faces: np.n
         m.doc_string = f"ferry {name}: {card['arch']} ({src.stage}), logits over {labels}"
         staged = tmp / "staged" / dest.name
         save_info = save_onnx(m, staged, cfg.external_data_threshold)
-        parity = check_parity(model, staged, x, cfg.atol, cfg.min_agreement)
+        parity = check_parity(model, staged, pre, x, cfg.atol, cfg.min_agreement)
         save_info = save_onnx(onnx.load(str(staged)), dest, cfg.external_data_threshold)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -30,7 +30,7 @@ import numpy as np
 import onnx
 from onnxruntime.quantization import CalibrationDataReader
 
-from export.onnx_export import (INPUT_NAME, OUTPUT_NAME, FaceError, read_metadata, real_faces, run_onnx, save_onnx,
+from export.onnx_export import (INPUT_NAME, OUTPUT_NAME, FaceError, read_metadata, real_faces, save_onnx,
                                 set_metadata, tensor_bytes)
 from ferry import config as cfgio
 from ferry import hostinfo
@@ -38,6 +38,7 @@ from ferry.ort import session
 from ferry.splits import draw_faces
 from ferry_robot.preprocess import Preprocess
 from models.artifact import Artifact
+from models.predict import OnnxPredictor
 
 log = logging.getLogger(__name__)
 
@@ -271,8 +272,8 @@ def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_f
         set_metadata(m, props)
         save_info = save_onnx(m, dest, 2 * 1024 ** 3)
         # ---------------------------------------------------------------- checks and measurements
-        f_logits = run_onnx(session(src.path), x_eval)
-        q_logits = run_onnx(session(dest), x_eval)
+        f_logits = OnnxPredictor(src.path, pre).batch_scores(x_eval)
+        q_logits = OnnxPredictor(dest, pre).batch_scores(x_eval)
         agreement = float((f_logits.argmax(1) == q_logits.argmax(1)).mean())
         max_diff = float(np.abs(f_logits - q_logits).max())
         lat_fp32 = latency(src.path, x_eval[:1], cfg.bench_runs, cfg.bench_warmup, cfg.bench_threads)

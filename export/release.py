@@ -24,6 +24,7 @@ from typing import Any
 from ferry.config import setup_logging
 from ferry_robot.bundle import BundleError
 from models.artifact import Artifact, ArtifactError
+from models.measurement import Measurement, MeasurementError, ProfileReport
 
 log = logging.getLogger(__name__)
 RELEASES = Path("models/release")  # a bundle per release, and the ``current`` link the robot reads
@@ -33,27 +34,27 @@ class ReleaseError(ValueError):
     """Nothing can be released from this report (names the report and what to do)."""
 
 
-def choose(report: dict[str, Any], which: str | None = None) -> dict[str, Any]:
-    recs = report["artifacts"]
+def choose(report: ProfileReport, which: str | None = None) -> Measurement:
+    recs = report.artifacts
     if which:
-        hits = [r for r in recs if r["name"] == which or r["sha256"].startswith(which)]
+        hits = [r for r in recs if r.name == which or r.sha256.startswith(which)]
         if len(hits) != 1:
             raise ReleaseError(f"--artifact {which!r} matches {len(hits)} measured artifacts; names: "
-                               f"{[r['name'] for r in recs]}")
-        if hits[0]["verdict"]["verdict"] != "pass":
-            raise ReleaseError(f"{which}: did not pass the gate: {hits[0]['verdict']['summary']}")
+                               f"{[r.name for r in recs]}")
+        if not hits[0].passed:
+            raise ReleaseError(f"{which}: did not pass the gate: {hits[0].verdict.summary()}")
         return hits[0]
     # the profile chose it (profiles.gate.best: highest CI lower bound, then smallest, then fastest); release only
     # reads that choice, and still refuses it unless its record says it passed
-    passing = [r for r in recs if r["verdict"]["verdict"] == "pass"]
+    passing = [r for r in recs if r.passed]
     if not passing:
-        lines = [f"{r['name']}: {r['verdict']['summary']}" for r in recs]
-        raise ReleaseError("no artifact passed profile {!r}; nothing to release:\n  ".format(report["profile"]["name"])
+        lines = [f"{r.name}: {r.verdict.summary()}" for r in recs]
+        raise ReleaseError("no artifact passed profile {!r}; nothing to release:\n  ".format(report.profile["name"])
                            + "\n  ".join(lines))
-    rc = report.get("release_candidate") or {}
-    chosen = next((r for r in passing if r["sha256"] == rc.get("sha256")), None)
+    rc = report.release_candidate
+    chosen = next((r for r in passing if rc is not None and r.sha256 == rc.sha256), None)
     if chosen is None:
-        raise ReleaseError(f"the report's release_candidate {rc.get('name')!r} is not one of its passing records; "
+        raise ReleaseError(f"the report's release_candidate {rc and rc.name!r} is not one of its passing records; "
                            "rerun `nox -s profile`, or pick one with --artifact")
     return chosen
 
@@ -65,25 +66,28 @@ class ReportError(ReleaseError):
     """The --report given is not a profile report (bad input: exit 2)."""
 
 
-def read_report(path: Path) -> dict[str, Any]:
-    """A profile report (profile.json from ``nox -s profile``), checked for what release reads from it."""
+def read_report(path: Path) -> ProfileReport:
+    """A profile report (profile.json from ``nox -s profile``): every record parsed, the profile checked for what
+    release reads from it."""
     path = Path(path)
     hint = "give the profile.json that `nox -s profile` wrote (reports/profile/profile.json)"
     if not path.is_file() or path.stat().st_size > MAX_REPORT_BYTES:
         raise ReportError(f"{path}: not a regular file of at most {MAX_REPORT_BYTES} bytes; {hint}")
     try:
-        report = json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except (ValueError, UnicodeDecodeError) as e:
         raise ReportError(f"{path}: not JSON ({type(e).__name__}: {str(e)[:80]}); {hint}") from None
     try:
-        ok = (isinstance(report["artifacts"], list) and all(isinstance(r, dict) for r in report["artifacts"])
-              and isinstance(report["profile"]["name"], str)
-              and 0 < float(report["profile"]["accuracy"]["ci_level"]) < 100)  # percent: 95 or 98
+        report = ProfileReport.from_dict(data, str(path))
+    except MeasurementError as e:
+        raise ReportError(f"{e}; {hint}") from None
+    try:
+        ok = (isinstance(report.profile["name"], str)
+              and 0 < float(report.profile["accuracy"]["ci_level"]) < 100)  # percent: 95 or 98
     except (KeyError, TypeError, ValueError):
         ok = False
     if not ok:
-        raise ReportError(f"{path}: not a profile report (it needs artifacts [...] and profile.accuracy.ci_level); "
-                           f"{hint}")
+        raise ReportError(f"{path}: not a profile report (its profile needs a name and accuracy.ci_level); {hint}")
     return report
 
 
@@ -93,17 +97,17 @@ def release(report_path: Path, out_dir: Path | None, name: str | None = None, wh
     from export.bundle import write_bundle
 
     report = read_report(report_path)
-    if report.get("embedded_default"):
+    if report.embedded_default:
         raise ReleaseError(f"{report_path}: measured on the embedded default (drawn faces), not FER2013; rerun "
                            f"`nox -s profile -- --data DIR` before releasing")
     chosen = choose(report, which)
-    out_dir = out_dir or RELEASES / (name or chosen["name"])
-    art = Artifact.load(chosen["path"])  # verifies the file still has the measured sha256
-    out = write_bundle(art, chosen, report, out_dir, name, tta=chosen.get("tta", "none"), crop=crop)
-    a = chosen["accuracy"]
+    out_dir = out_dir or RELEASES / (name or chosen.name)
+    art = Artifact.load(chosen.path)  # verifies the file still has the measured sha256
+    out = write_bundle(art, chosen, report, out_dir, name, tta=chosen.tta, crop=crop)
+    a = chosen.accuracy
     log.info("release: %s (%s, %s) -> %s: accuracy %.4f [98%% CI %.4f, %.4f] n=%d, %.3f MB, face p95 %.2f ms",
-             chosen["name"], chosen["stage"], chosen["sha256"][:12], out, a["accuracy"], a["ci98_low"], a["ci98_high"],
-             a["n"], chosen["size"]["mb"], chosen["latency"]["face"]["p95_ms"])
+             chosen.name, chosen.stage, chosen.sha256[:12], out, a.accuracy, a.ci98_low, a.ci98_high, a.n,
+             chosen.size.mb, chosen.latency.face.p95_ms)
     return out
 
 

@@ -282,14 +282,18 @@ def _local_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
 
 
-def _remote(target: Target, cfg: ShipConfig, *args: str) -> dict[str, Any]:
+def _receiver(target: Target, cfg: ShipConfig, args: list[str]) -> tuple[list[str], dict[str, str] | None]:
+    """The command (and its environment) that runs the receiver script with ``args`` at ``target``: ``sh`` here for
+    a local DEST, over ssh for ``host:path``."""
     if target.host is None:
-        cmd = ["sh", "-c", REMOTE_SH, "ferry-ship", *args]
-        proc = _run(cmd, cfg, f"{args[0]} at {target}", env=_local_env())
-    else:
-        remote = "sh -s -- " + " ".join(shlex.quote(a) for a in args)
-        cmd = ["ssh", *cfg.ssh_opts(), "--", target.host, remote]
-        proc = _run(cmd, cfg, f"{args[0]} at {target}", input=REMOTE_SH)
+        return ["sh", "-c", REMOTE_SH, "ferry-ship", *args], _local_env()
+    remote = "sh -c " + shlex.quote(REMOTE_SH) + " ferry-ship " + " ".join(shlex.quote(a) for a in args)
+    return ["ssh", *cfg.ssh_opts(), "--", target.host, remote], None
+
+
+def _remote(target: Target, cfg: ShipConfig, *args: str) -> dict[str, Any]:
+    cmd, env = _receiver(target, cfg, list(args))
+    proc = _run(cmd, cfg, f"{args[0]} at {target}", env=env)
     if proc.returncode == 4:
         raise ShipInputError(_one_line(proc.stderr))  # names the folder and the fix
     if proc.returncode != 0:
@@ -316,13 +320,7 @@ def _holding(target: Target, cfg: ShipConfig, create: bool | None) -> Iterator[d
     block ends and closes its stdin; if this ship dies, that process (and so the lock) goes with it. ``create``:
     make a missing DEST (True), refuse it as bad input (False), or as "nothing shipped there" (None)."""
     args = ["hold", target.path, {True: "1", False: "0", None: "x"}[create], str(int(cfg.lock_wait_s))]
-    if target.host is None:
-        env = _local_env()
-        cmd = ["sh", "-c", REMOTE_SH, "ferry-ship", *args]
-    else:
-        env = None
-        remote = "sh -c " + shlex.quote(REMOTE_SH) + " ferry-ship " + " ".join(shlex.quote(a) for a in args)
-        cmd = ["ssh", *cfg.ssh_opts(), "--", target.host, remote]
+    cmd, env = _receiver(target, cfg, args)
     try:
         proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, env=env)

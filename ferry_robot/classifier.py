@@ -33,6 +33,11 @@ class ClassifierError(ValueError):
     """The model cannot be run as the bundle describes (names what was observed and what was expected)."""
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS has one): the most threads worth asking for."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def softmax(x: np.ndarray) -> np.ndarray:
     z = x - x.max(axis=1, keepdims=True)
     e = np.exp(z)

@@ -116,7 +116,9 @@ def _same_file(a: str, b: str) -> bool:
 def check_args(args: argparse.Namespace) -> None:
     """Raise UsageError listing every bad argument (each with its fix) before anything is loaded."""
     problems = []
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    from ferry_robot.classifier import usable_cores
+
+    cores = usable_cores()
     if not 1 <= args.threads <= cores:
         problems.append("--threads {}: give 1 to {} ONNX Runtime threads (the cores here; the Tiago++ budget is "
                         "2)".format(args.threads, cores))

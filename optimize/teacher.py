@@ -24,6 +24,7 @@ from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from models import pretrained as pretrained_io
 from models.artifact import Artifact
+from models.predict import TorchPredictor, predict
 from optimize import augment, trainer
 from optimize.trainer import ResumeError
 from ferry import stats
@@ -75,18 +76,13 @@ class TeacherConfig:
 def evaluate_split(model: torch.nn.Module, x: np.ndarray, y: np.ndarray, pre: Preprocess,
                    tta: tuple[str, ...] = ("flip",)) -> dict[str, Any]:
     """Accuracy (Wilson CIs), per-class recall and macro-F1 without TTA; ``tta`` adds the same figures under
-    each listed mode (``ferry_robot.tta``: views of the resized faces, mean of the logits) in ``out["tta"]``."""
-    from ferry_robot import tta as tta_mod
-
+    each listed mode (``models.predict``: the robot's views and merge) in ``out["tta"]``."""
     def summary(logits: np.ndarray) -> dict[str, Any]:
         return stats.classification_summary(y, logits.argmax(1), LABELS)
 
-    result = summary(trainer.predict_logits(model, x, pre, progress=True, desc="test"))
-    result["tta"] = {}
-    for mode in tta:
-        v = tta_mod.views(x, mode)
-        logits = trainer.predict_logits(model, v.reshape(-1, *v.shape[2:]), pre, progress=True, desc=f"test {mode}")
-        result["tta"][mode] = summary(tta_mod.merge(logits, tta_mod.N_VIEWS[mode]))
+    pred = TorchPredictor(model, pre, channels_last=True)
+    result = summary(predict(pred, x, "none", desc="test"))
+    result["tta"] = {mode: summary(predict(pred, x, mode, desc=f"test {mode}")) for mode in tta}
     return result
 
 

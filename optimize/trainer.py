@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from ferry.io import atomic_path, folder_lock
 from ferry_robot.preprocess import Preprocess
+from models.predict import TorchPredictor, predict
 from optimize import augment
 
 log = logging.getLogger(__name__)
@@ -171,14 +172,10 @@ def to_input(pixels: torch.Tensor, pre: Preprocess) -> torch.Tensor:
 @torch.no_grad()
 def predict_logits(model: nn.Module, images: np.ndarray, pre: Preprocess, batch_size: int = 256,
                    progress: bool = False, desc: str = "eval") -> np.ndarray:
-    """Logits for uint8 images already at the contract's size, through the numpy contract (no augmentation)."""
-    model.eval()
-    device = next(model.parameters(), torch.empty(0)).device  # where the model is (the CPU unless fit moved it)
-    out = []
-    for i in tqdm(range(0, len(images), batch_size), desc=desc, disable=not progress, leave=False, unit="batch"):
-        x = torch.from_numpy(pre.normalize(images[i:i + batch_size])).to(device)
-        out.append(model(x.contiguous(memory_format=torch.channels_last)).float().cpu())
-    return torch.cat(out).numpy() if out else np.zeros((0, 7), np.float32)
+    """Logits for uint8 face crops through the contract, no TTA (``models.predict``, on the model's device, in the
+    channels-last format training uses)."""
+    return predict(TorchPredictor(model, pre, channels_last=True), images, "none", batch_size,
+                   desc if progress else None)
 
 
 def make_optimizer(groups: list[dict[str, Any]], cfg: LoopConfig) -> torch.optim.Optimizer:

@@ -3,53 +3,16 @@
 Every limit of the profile is checked and every violation is listed with its observed value, the limit and what to
 try next; host problems that make the measurement itself unrepresentative (a busy host, fewer cores than the profile,
 an ISA unlike the robot's) are warnings unless the profile's ``measure.host_isa_must_match`` makes ISA a limit.
+The verdict and its checks are :class:`models.measurement.Verdict` and ``Check``: they travel with the measurement
+into the report and the release manifest.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from dataclasses import dataclass, field
 
+from models.measurement import Check, Measurement, Paired, Verdict
 from profiles.profile import RobotProfile
-
-
-@dataclass(frozen=True)
-class Check:
-    check: str
-    observed: Any
-    limit: Any
-    unit: str = ""
-    ok: bool = True
-    suggestion: str = ""
-
-    def __str__(self) -> str:
-        obs = f"{self.observed:.4g}" if isinstance(self.observed, float) else str(self.observed)
-        lim = f"{self.limit:.4g}" if isinstance(self.limit, float) else str(self.limit)
-        u = f" {self.unit}" if self.unit else ""
-        return f"{self.check}: observed {obs}{u}, limit {lim}{u}" + (f" — {self.suggestion}" if self.suggestion else "")
-
-
-@dataclass(frozen=True)
-class Verdict:
-    name: str
-    sha256: str
-    passed: bool
-    checks: tuple[Check, ...] = ()
-    warnings: tuple[str, ...] = ()
-
-    @property
-    def violations(self) -> tuple[Check, ...]:
-        return tuple(c for c in self.checks if not c.ok)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "sha256": self.sha256, "verdict": "pass" if self.passed else "fail",
-                "violations": [asdict(c) for c in self.violations], "checks": [asdict(c) for c in self.checks],
-                "warnings": list(self.warnings), "summary": self.summary()}
-
-    def summary(self) -> str:
-        if self.passed:
-            return "pass"
-        return "fail: " + "; ".join(str(c) for c in self.violations)
 
 
 class GateError(RuntimeError):
@@ -64,7 +27,7 @@ class GateError(RuntimeError):
         super().__init__("\n".join(lines))
 
 
-def _drop_check(label: str, pair: dict[str, Any] | None, limit: float | None, level: int, required: bool,
+def _drop_check(label: str, pair: Paired | None, limit: float | None, level: int, required: bool,
                 suggestion: str) -> Check | None:
     if limit is None:
         return None
@@ -73,20 +36,19 @@ def _drop_check(label: str, pair: dict[str, Any] | None, limit: float | None, le
             return None
         return Check(f"paired drop vs {label}", "not measured", limit, "", False,
                      f"the {label} is in the lineage but was not measured; include its artifact record in the run")
-    drop_hi = -pair[f"diff_ci{level}_low"]  # upper bound of (reference - candidate)
-    return Check(f"paired drop vs {label} ({level}% CI upper bound, McNemar p={pair['mcnemar_p']:.3g}, "
-                 f"point {-pair['diff']:+.4f})", round(drop_hi, 6), limit, "", drop_hi <= limit, suggestion)
+    drop_hi = -pair.ci(level)[0]  # upper bound of (reference - candidate)
+    return Check(f"paired drop vs {label} ({level}% CI upper bound, McNemar p={pair.mcnemar_p:.3g}, "
+                 f"point {-pair.diff:+.4f})", round(drop_hi, 6), limit, "", drop_hi <= limit, suggestion)
 
 
 ACCURACY_CHECKS = ("accuracy", "recall ", "paired drop vs ")  # the checks that measure faces, not the machine
 
 
-def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | None = None,
-         parent: dict[str, Any] | None = None, *, teacher_expected: bool = False,
-         parent_expected: bool = False, embedded: bool = False) -> Verdict:
-    """Verdict for one measurement record (from :func:`profiles.measure.measure`).
+def gate(rec: Measurement, profile: RobotProfile, teacher: Paired | None = None, parent: Paired | None = None, *,
+         teacher_expected: bool = False, parent_expected: bool = False, embedded: bool = False) -> Verdict:
+    """Verdict for one measurement (from :func:`profiles.measure.measure`).
 
-    ``teacher``/``parent`` are :func:`profiles.measure.paired` results with the teacher/parent as reference;
+    ``teacher``/``parent`` compare it with its teacher/parent as the reference;
     ``*_expected`` says the lineage has one, so a missing comparison is a violation rather than not applicable.
     ``embedded``: accuracy was measured on the embedded default (drawn faces), which says nothing about real faces:
     the accuracy checks are then reported as warnings, and only the machine's checks (size, memory, latency,
@@ -97,64 +59,64 @@ def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | N
     b, lat, acc_spec = profile.budget, profile.latency, profile.accuracy
     level = acc_spec.ci_level
 
-    if rec.get("error"):
-        checks.append(Check("measurement", rec["error"].splitlines()[0][:300], "completes", "", False,
+    if rec.error:
+        checks.append(Check("measurement", rec.error.splitlines()[0][:300], "completes", "", False,
                             "see the error; the profile's JSON has the subprocess's stderr tail"))
-    checks.append(Check("runtime", rec["kind"], "onnx", "", rec["kind"] == "onnx",
+    checks.append(Check("runtime", rec.kind, "onnx", "", rec.kind == "onnx",
                         "the robot runs onnxruntime only: export it (export.onnx_export) and quantize it"))
-    size = rec["size"]["mb"]
+    size = rec.size.mb
     checks.append(Check(f"model file (budget {b.model_file_mb:g} MB less {b.detector_files_mb:g} MB of detector files;"
-                        f" {rec['size']['mib']:.2f} MiB)", round(size, 4), round(b.classifier_mb, 4), "MB",
+                        f" {rec.size.mib:.2f} MiB)", round(size, 4), round(b.classifier_mb, 4), "MB",
                         bool(size <= b.classifier_mb), "quantize to int8 (about 4x smaller) or prune channels"))
-    rss = rec.get("rss_peak_mb")
+    rss = rec.rss_peak_mb
     checks.append(Check("peak RSS", None if rss is None else round(rss, 1), b.ram_mb, "MB",
                         rss is not None and rss <= b.ram_mb,
                         "smaller model or batch; onnxruntime: disable the CPU memory arena"))
-    L = rec.get("latency", {})
-    face, frame = L.get("face", {}).get("p95_ms"), L.get("frame", {}).get("p95_ms")
+    L = rec.latency
+    face, frame = (None, None) if L is None else (L.face.p95_ms, L.frame.p95_ms)
     checks.append(Check("latency per face, batch 1, p95", None if face is None else round(face, 3), lat.face_p95_ms,
                         "ms", face is not None and face <= lat.face_p95_ms,
                         "int8 quantization, pruning, or a smaller input size"))
-    n = L.get("frame", {}).get("faces", lat.faces_per_frame)
+    n = lat.faces_per_frame if L is None else L.frame.faces
     checks.append(Check(f"latency per frame, {n} faces, p95", None if frame is None else round(frame, 3),
                         lat.frame_p95_ms, "ms", frame is not None and frame <= lat.frame_p95_ms,
                         "int8 quantization, pruning, or classify fewer faces per frame"))
     fs = profile.frame
     if fs.rate_hz:
-        pl = L.get("pipeline") or {}
-        whole = pl.get("total", {}).get("p95_ms")
+        pl = None if L is None else L.pipeline
+        whole = None if pl is None else pl.total.p95_ms
         w, h = fs.size
-        checks.append(Check(f"whole frame at {fs.rate_hz:g} Hz ({w}x{h}, {pl.get('detector', fs.detector)}@"
+        checks.append(Check(f"whole frame at {fs.rate_hz:g} Hz ({w}x{h}, {fs.detector if pl is None else pl.detector}@"
                             f"{fs.detect_width or w} px, {fs.faces} faces: detect + crop + classify + track + draw), "
                             f"p95", "not measured" if whole is None else round(whole, 3), round(fs.budget_ms, 3),
                             "ms", whole is not None and whole <= fs.budget_ms,
                             "detect at a lower frame.detect_width, detect every k-th frame (ferry-robot "
                             "--detect-every), or a faster classifier (int8, pruning, no TTA)"
                             if whole is not None else "only ONNX artifacts run the runtime's frame; export it"))
-        if pl and pl.get("detector") != fs.detector:
+        if pl and pl.detector != fs.detector:
             warnings.append(f"the profile's detector {fs.detector!r} is unavailable on this host's OpenCV; the whole "
-                            f"frame was measured with {pl.get('detector')!r}")
-        if pl and pl.get("detected_mean", fs.faces) < fs.faces:
-            warnings.append(f"the detector found {pl['detected_mean']:.2f} of {fs.faces} pasted faces per frame on "
-                            f"average ({pl.get('faces_source')}); the missed ones were classified from their pasted "
+                            f"frame was measured with {pl.detector!r}")
+        if pl and pl.detected_mean < fs.faces:
+            warnings.append(f"the detector found {pl.detected_mean:.2f} of {fs.faces} pasted faces per frame on "
+                            f"average ({pl.faces_source}); the missed ones were classified from their pasted "
                             f"boxes, so every frame classified {fs.faces}")
 
-    acc = rec.get("accuracy")
+    acc = rec.accuracy
     if acc is None:
         checks.append(Check("accuracy", "not measured", acc_spec.floor, "", False,
                             "pass --data DIR (FER2013 with test/<class>/*.jpg) or set FER2013_DIR"))
     else:
-        low = acc[f"ci{level}_low"]
-        checks.append(Check(f"accuracy {level}% CI lower bound (Wilson, n={acc['n']}, point {acc['accuracy']:.4f})",
+        low = acc.ci(level)[0]
+        checks.append(Check(f"accuracy {level}% CI lower bound (Wilson, n={acc.n}, point {acc.accuracy:.4f})",
                             round(low, 6), acc_spec.floor, "", low >= acc_spec.floor,
                             "distil longer, prune less, or calibrate int8 on more images"))
-        for label, r in acc["per_class"].items():
-            v = {"point": r["recall"], "ci_low": r["ci_low"] if level == 98 else r["ci95_low"],
-                 "ci_high": r["ci_high"] if level == 98 else r["ci95_high"]}[acc_spec.recall_bound]
+        for label, r in acc.per_class.items():
+            lo, hi = r.ci(level)
+            v = {"point": r.recall, "ci_low": lo, "ci_high": hi}[acc_spec.recall_bound]
             ok = v == v and v >= acc_spec.recall_floor  # NaN (empty class) fails
             bound = "" if acc_spec.recall_bound == "point" else f" {level}% CI {acc_spec.recall_bound}"
-            checks.append(Check(f"recall {label}{bound} (n={r['n']})", round(v, 6), acc_spec.recall_floor, "", ok,
-                                f"class-weighted loss or oversampling of {label}; its n={r['n']} makes the "
+            checks.append(Check(f"recall {label}{bound} (n={r.n})", round(v, 6), acc_spec.recall_floor, "", ok,
+                                f"class-weighted loss or oversampling of {label}; its n={r.n} makes the "
                                 f"estimate noisy"))
     for c in (_drop_check("teacher", teacher, acc_spec.max_drop_vs_teacher, level, teacher_expected,
                           "distil longer/with a higher temperature, or prune less"),
@@ -164,13 +126,13 @@ def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | N
         if c is not None:
             checks.append(c)
 
-    host = L.get("host", {})
-    if host:
-        isa = set(host.get("isa", []))
+    host = None if L is None else L.host
+    if host is not None:
+        isa = set(host.isa)
         extra = sorted(isa & set(profile.cpu.isa_absent))
         missing = sorted(set(profile.cpu.isa_required) - isa)
         if extra or missing:
-            msg = (f"host {host.get('cpu')} ISA differs from the profile's assumption ({profile.cpu.model}): "
+            msg = (f"host {host.cpu} ISA differs from the profile's assumption ({profile.cpu.model}): "
                    f"has {extra or '-'} that the target lacks, lacks {missing or '-'}; latency is not representative, "
                    f"and neither is int8 accuracy (AVX2 without VNNI runs U8S8 through VPMADDUBSW, which can "
                    f"saturate; a VNNI host hides that)")
@@ -180,12 +142,12 @@ def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | N
                                     "measure on a host like the robot (lscpu: " + profile.cpu.verify + ")"))
             else:
                 warnings.append(msg)
-        pinned = host.get("pinned", [])
+        pinned = host.pinned or []
         if len(pinned) < profile.cpu.cores:
             warnings.append(f"measured on {len(pinned)} core(s), the profile has {profile.cpu.cores}: "
                             f"latency is pessimistic")
-        load = host.get("loadavg_1m")
-        if load is not None and load > 0.5 * len(pinned or [1]):
+        load = host.loadavg_1m
+        if load > 0.5 * len(pinned or [1]):
             warnings.append(f"host load average {load} on {len(pinned)} pinned core(s) during the latency run: "
                             f"other work competed; latency is pessimistic, rerun on an idle host")
     if embedded:
@@ -195,7 +157,7 @@ def gate(rec: dict[str, Any], profile: RobotProfile, teacher: dict[str, Any] | N
         warnings.append(f"accuracy measured on the embedded default ({len(faces)} checks not gated): pass --data "
                         f"DIR (FER2013) for figures that mean something")
     passed = all(c.ok for c in checks)
-    return Verdict(rec["name"], rec["sha256"], passed, tuple(checks), tuple(warnings))
+    return Verdict(rec.name, rec.sha256, passed, tuple(checks), tuple(warnings))
 
 
 @dataclass(frozen=True)
@@ -205,13 +167,13 @@ class Ranking:
     level: int = 98
     order: tuple[str, ...] = field(default=("ci_low desc", "size_bytes asc", "face_p95_ms asc"))
 
-    def key(self, rec: dict[str, Any]) -> tuple[float, int, float]:
-        return (-rec["accuracy"][f"ci{self.level}_low"], rec["size"]["bytes"], rec["latency"]["face"]["p95_ms"])
+    def key(self, rec: Measurement) -> tuple[float, int, float]:
+        return (-rec.accuracy.ci(self.level)[0], rec.size.bytes, rec.latency.face.p95_ms)
 
 
-def best(records: list[dict[str, Any]], level: int = 98) -> dict[str, Any] | None:
+def best(records: list[Measurement], level: int = 98) -> Measurement | None:
     """The passing record to release (records carry their ``verdict``), or None when none passed."""
-    passing = [r for r in records if r.get("verdict", {}).get("verdict") == "pass"]
+    passing = [r for r in records if r.passed]
     if not passing:
         return None
     return sorted(passing, key=Ranking(level).key)[0]

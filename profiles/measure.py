@@ -1,9 +1,9 @@
 """Measurements of one artifact against a robot profile, each in a fresh subprocess pinned to the profile's cores.
 
-``measure(art, profile, data_dir, work_dir)`` returns one dict (JSON-ready): file size, params/MACs, latency at
-batch 1 and batch N (median/p95/p99 after warm-up, with the host's CPU model, ISA flags and load beside it), peak
-RSS, and accuracy on the test split (Wilson + normal CIs at z95/z98, macro-F1, per-class recall with CIs, confusion
-matrix). Per-item predictions are saved beside (``work_dir/<sha>.preds.npz``, keyed by image key) so
+``measure(art, profile, data_dir, work_dir)`` returns a :class:`models.measurement.Measurement`: file size,
+params/MACs, latency at batch 1 and batch N (median/p95/p99 after warm-up, with the host's CPU model, ISA flags and
+load beside it), peak RSS, and accuracy on the test split (Wilson + normal CIs at z95/z98, macro-F1, per-class
+recall with CIs, confusion matrix). Per-item predictions are saved beside (``work_dir/<sha>.preds.npz``, keyed by image key) so
 :func:`paired` can compare two artifacts item by item (McNemar + CI of the paired difference).
 
 Why subprocesses: a fresh interpreter per measurement means no warm caches, allocator state or thread pools from
@@ -24,14 +24,16 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from ferry import hostinfo
 from ferry.config import setup_logging
+from models.measurement import Accuracy, Latency, Measurement, MeasurementError, ModelIO, Size
 
 log = logging.getLogger(__name__)
+R = TypeVar("R", Accuracy, Latency)
 
 ONNX_SUFFIXES = (".onnx",)
 TORCH_SUFFIXES = (".safetensors", ".pt", ".pth")
@@ -86,7 +88,7 @@ def kind_of(path: Path) -> str:
     raise MeasureError(f"{path}: cannot measure a {path.suffix!r} file; expected .onnx or a torch checkpoint")
 
 
-def file_size(path: Path) -> dict[str, Any]:
+def file_size(path: Path) -> Size:
     """Bytes of the model and of any ONNX external-data files it references; MB = 10^6 B, MiB = 2^20 B."""
     files = [path]
     if path.suffix == ".onnx":
@@ -99,7 +101,7 @@ def file_size(path: Path) -> dict[str, Any]:
                 ext.update(e.value for e in t.external_data if e.key == "location")
         files += [path.parent / e for e in sorted(ext)]
     total = sum(f.stat().st_size for f in files)
-    return {"bytes": total, "mb": total / 1e6, "mib": total / 2**20, "files": [f.name for f in files]}
+    return Size(bytes=total, mb=total / 1e6, mib=total / 2**20, files=[f.name for f in files])
 
 
 def onnx_counts(path: Path) -> dict[str, int]:
@@ -164,7 +166,7 @@ def onnx_counts(path: Path) -> dict[str, int]:
     return {"params": int(params), "macs": int(macs)}
 
 
-def onnx_io(path: Path) -> dict[str, Any]:
+def onnx_io(path: Path) -> ModelIO:
     """Input/output names and the output kind (probabilities when the graph ends in Softmax, else logits)."""
     import onnx
 
@@ -178,9 +180,9 @@ def onnx_io(path: Path) -> dict[str, Any]:
     kind = "probabilities" if last is not None and last.op_type in ("Softmax", "LogSoftmax") else "logits"
     if last is not None and last.op_type == "LogSoftmax":
         kind = "logits"  # log-probabilities are logits up to a constant; argmax is the same
-    return {"input": inputs[0] if inputs else None, "inputs": inputs, "output": outputs[0] if outputs else None,
-            "outputs": outputs, "output_kind": kind, "opset": [{"domain": o.domain, "version": o.version}
-                                                              for o in m.opset_import]}
+    return ModelIO(input=inputs[0] if inputs else None, inputs=inputs, output=outputs[0] if outputs else None,
+                   outputs=outputs, output_kind=kind,
+                   opset=[{"domain": o.domain, "version": o.version} for o in m.opset_import])
 
 
 # ---------------------------------------------------------------------------------------------------------- workers
@@ -299,13 +301,11 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
 
         torch.set_num_threads(cores)
         rss_base = _rss_mb()
-        from profiles.evaluate import load_predictor
+        from models.predict import load_predictor, predict
 
         t0 = time.perf_counter()
         p = load_predictor(spec["path"], threads=cores)
         load_s = time.perf_counter() - t0
-
-        from profiles.evaluate import predict
 
         def run(batch):
             return predict(p, batch, mode)
@@ -339,7 +339,7 @@ def _accuracy_worker(spec: dict[str, Any]) -> dict[str, Any]:
     from ferry.stats import Z95, Z98, classification_summary, per_class_recall_ci, wilson_ci
     from ferry_robot import LABELS
     from ferry_robot.preprocess import Preprocess
-    from profiles.evaluate import OnnxPredictor, load_predictor, predict
+    from models.predict import OnnxPredictor, load_predictor, predict
 
     data = pick_test_split(load_folder(spec["data"], subdirs=("test",), progress=False), "public")
     cores = spec["cores"]
@@ -412,66 +412,71 @@ def _run_worker(kind: str, spec: dict[str, Any], work_dir: Path, tag: str, timeo
     return json.loads(out_path.read_text())
 
 
-def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta: str = "none") -> dict[str, Any]:
+def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta: str = "none") -> Measurement:
     """Every figure of one artifact (an :class:`models.artifact.Artifact`) against ``profile``, run as the robot
     would run it under test-time augmentation ``tta`` (``ferry_robot.tta``: accuracy and latency both)."""
     work_dir = Path(work_dir)
     path = Path(art.path)
     kind = kind_of(path)
     tag = f"{art.name}-{art.sha256[:12]}".replace("/", "_") + ("" if tta == "none" else f"-tta_{tta}")
-    rec: dict[str, Any] = {"name": art.name, "stage": art.stage, "kind": kind, "path": str(path), "tta": tta,
-                           "sha256": art.sha256, "parent_sha256": art.parent_sha256, "lineage": art.lineage,
-                           "preprocessing": art.preprocessing}
-    counts = {k: art.metrics[k] for k in ("params", "macs") if isinstance(art.metrics.get(k), (int, float))}
+    counts = {k: int(art.metrics[k]) for k in ("params", "macs") if isinstance(art.metrics.get(k), (int, float))}
     source = "record"
+    io = None
     try:
-        rec["size"] = file_size(path)
+        size = file_size(path)
         if kind == "onnx":
-            rec["io"] = onnx_io(path)
+            io = onnx_io(path)
             if len(counts) < 2:
                 counts = {**onnx_counts(path), **counts}
                 source = "onnx graph" if not counts.keys() & art.metrics.keys() else "record + onnx graph"
     except Exception as e:  # protobuf/onnx raise their own types for a corrupt file
         raise MeasureError(f"{path}: cannot read the model ({type(e).__name__}: {e})") from e
-    rec["params"], rec["macs"] = counts.get("params"), counts.get("macs")
-    rec["counts_source"] = source if counts else None
     m = profile.measure
     base = {"path": str(path), "kind": kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing,
             "tta": tta}
     labels = list(art.labels)
-    rec["labels"] = labels
+    output_kind = io.output_kind if io is not None else "logits"
     timeout = 4 * m.max_seconds + 600
     t0 = time.perf_counter()
     fs = profile.frame
     frame_spec = {"rate_hz": fs.rate_hz, "faces": fs.faces, "detector": fs.detector, "detect_width": fs.detect_width,
                   "size": list(fs.size), "frames": fs.frames} if fs.rate_hz else None
-    rec["latency"] = _run_worker("latency", {**base, "crop_size": m.crop_size, "measure": {
+    raw = _run_worker("latency", {**base, "crop_size": m.crop_size, "measure": {
         "warmup": m.warmup, "runs": m.runs, "runs_frame": m.runs_frame, "max_seconds": m.max_seconds,
         "min_runs": m.min_runs}, "faces_per_frame": profile.latency.faces_per_frame, "labels": labels,
-        "output_kind": rec.get("io", {}).get("output_kind", "logits"), "frame": frame_spec,
-        "data": None if data_dir is None else str(data_dir)}, work_dir, tag, timeout)
-    rec["latency"] = _summarise_latency(rec["latency"], work_dir / f"{tag}.timings.npz")
-    rec["rss_peak_mb"] = rec["latency"]["rss_peak_mb"]
+        "output_kind": output_kind, "frame": frame_spec, "data": None if data_dir is None else str(data_dir)},
+        work_dir, tag, timeout)
+    lat = _summarise_latency(raw, work_dir / f"{tag}.timings.npz", f"{path}: latency worker")
+    acc = preds = None
     if data_dir is not None:
         preds = work_dir / f"{tag}.preds.npz"
-        rec["accuracy"] = _run_worker("accuracy", {**base, "data": str(data_dir), "labels": labels,
-                                                   "output_kind": rec.get("io", {}).get("output_kind", "logits"),
-                                                   "preds": str(preds)}, work_dir, tag, timeout)
-        rec["preds"] = str(preds)
-    rec["measure_wall_s"] = time.perf_counter() - t0
-    lat = rec["latency"]
-    acc = rec.get("accuracy", {})
-    pl = lat.get("pipeline")
+        acc = _parse(Accuracy, _run_worker("accuracy", {**base, "data": str(data_dir), "labels": labels,
+                                                        "output_kind": output_kind, "preds": str(preds)},
+                                           work_dir, tag, timeout), f"{path}: accuracy worker")
+    rec = Measurement(name=art.name, stage=art.stage, kind=kind, path=str(path), tta=tta, sha256=art.sha256,
+                      parent_sha256=art.parent_sha256, lineage=art.lineage, preprocessing=art.preprocessing,
+                      size=size, io=io, params=counts.get("params"), macs=counts.get("macs"),
+                      counts_source=source if counts else None, labels=labels, latency=lat,
+                      rss_peak_mb=lat.rss_peak_mb, accuracy=acc, preds=None if preds is None else str(preds),
+                      measure_wall_s=time.perf_counter() - t0)
+    pl = lat.pipeline
     log.info("measure: %s (%s): %.2f MB, face p95 %.2f ms, frame(%d) p95 %.2f ms%s, RSS %.0f MB%s [%s, %s]",
-             art.name, art.stage, rec["size"]["mb"], lat["face"]["p95_ms"], lat["frame"]["faces"],
-             lat["frame"]["p95_ms"], f", whole frame ({pl['detector']}, {pl['faces']} faces) p95 "
-             f"{pl['total']['p95_ms']:.2f} ms" if pl else "", rec["rss_peak_mb"],
-             f", acc {acc['accuracy']:.4f} [98% {acc['ci98_low']:.4f}, {acc['ci98_high']:.4f}] n={acc['n']}"
-             if acc else "", lat["host"]["cpu"], ",".join(lat["host"]["isa"]))
+             art.name, art.stage, size.mb, lat.face.p95_ms, lat.frame.faces, lat.frame.p95_ms,
+             f", whole frame ({pl.detector}, {pl.faces} faces) p95 {pl.total.p95_ms:.2f} ms" if pl else "",
+             lat.rss_peak_mb, f", acc {acc.accuracy:.4f} [98% {acc.ci98_low:.4f}, {acc.ci98_high:.4f}] n={acc.n}"
+             if acc else "", lat.host.cpu, ",".join(lat.host.isa))
     return rec
 
 
-def _summarise_latency(raw: dict[str, Any], timings_path: Path) -> dict[str, Any]:
+def _parse(cls: type[R], d: dict[str, Any], where: str) -> R:
+    """A worker's output as its typed record; one that does not fit the schema is a MeasureError."""
+    try:
+        return cls.from_dict(d, where)
+    except MeasurementError as e:
+        raise MeasureError(str(e)) from e
+
+
+def _summarise_latency(raw: dict[str, Any], timings_path: Path, where: str) -> Latency:
     from ferry.stats import latency_summary
 
     face = np.asarray(raw.pop("samples_face_ms"))
@@ -487,21 +492,21 @@ def _summarise_latency(raw: dict[str, Any], timings_path: Path) -> dict[str, Any
     if pl:
         raw["pipeline"] = {**{k: latency_summary(v) for k, v in stages.items()}, **pl}
     raw["timings"] = str(timings_path)
-    return raw
+    return _parse(Latency, raw, where)
 
 
-def failed_record(art, error: str) -> dict[str, Any]:
+def failed_record(art, error: str) -> Measurement:
     """The record of an artifact whose measurement failed: it fails the gate with the error as a violation."""
     path = Path(art.path)
     try:
         size = file_size(path)
     except Exception:  # an unreadable file: the error already says why
-        size = {"bytes": path.stat().st_size if path.exists() else 0, "mb": float("nan"), "mib": float("nan"),
-                "files": [path.name]}
-    return {"name": art.name, "stage": art.stage, "kind": path.suffix.lstrip("."), "path": str(path),
-            "sha256": art.sha256, "parent_sha256": art.parent_sha256, "lineage": art.lineage,
-            "preprocessing": art.preprocessing, "size": size, "params": art.metrics.get("params"),
-            "macs": art.metrics.get("macs"), "latency": {}, "rss_peak_mb": None, "error": error}
+        size = Size(bytes=path.stat().st_size if path.exists() else 0, mb=float("nan"), mib=float("nan"),
+                    files=[path.name])
+    return Measurement(name=art.name, stage=art.stage, kind=path.suffix.lstrip("."), path=str(path),
+                       sha256=art.sha256, parent_sha256=art.parent_sha256, lineage=art.lineage,
+                       preprocessing=art.preprocessing, size=size, params=art.metrics.get("params"),
+                       macs=art.metrics.get("macs"), rss_peak_mb=None, error=error)
 
 
 def load_preds(path: str | Path) -> dict[str, np.ndarray]:

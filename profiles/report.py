@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ferry.io import atomic_path, write_bytes_atomic
+from models.measurement import Measurement, ProfileReport
 
 log = logging.getLogger(__name__)
 
@@ -95,33 +97,23 @@ def _peer_name(r: dict[str, Any], peers: dict[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------- pareto
-def _objectives(r: dict[str, Any], level: int = 98) -> tuple[float, float, float] | None:
-    acc = r.get("accuracy")
-    if not acc or not r.get("latency", {}).get("face"):
+def _objectives(r: Measurement, level: int = 98) -> tuple[float, float, float] | None:
+    if r.accuracy is None or r.latency is None:
         return None
-    return (acc[f"ci{level}_low"], r["size"]["mb"], r["latency"]["face"]["p95_ms"])
+    return (r.accuracy.ci(level)[0], r.size.mb, r.latency.face.p95_ms)
 
 
-def pareto(records: list[dict[str, Any]], level: int = 98) -> list[dict[str, Any]]:
-    """Mark ``r["pareto"]``: no other record is at least as good on accuracy CI lower bound (higher), file size
-    and batch-1 p95 latency (lower) and strictly better on one. Returns the frontier."""
-    pts = [(r, _objectives(r, level)) for r in records]
-    front = []
-    for r, p in pts:
-        if p is None:
-            r["pareto"] = False
-            continue
-        dominated = False
-        for s, q in pts:
-            if q is None or s is r:
-                continue
-            if q[0] >= p[0] and q[1] <= p[1] and q[2] <= p[2] and (q[0] > p[0] or q[1] < p[1] or q[2] < p[2]):
-                dominated = True
-                break
-        r["pareto"] = not dominated
-        if not dominated:
-            front.append(r)
-    return front
+def pareto(records: list[Measurement], level: int = 98) -> list[Measurement]:
+    """The records, each with ``pareto`` set: True when no other record is at least as good on accuracy CI lower
+    bound (higher), file size and batch-1 p95 latency (lower) and strictly better on one."""
+    pts = [_objectives(r, level) for r in records]
+
+    def dominates(q: tuple[float, float, float], p: tuple[float, float, float]) -> bool:
+        return q[0] >= p[0] and q[1] <= p[1] and q[2] <= p[2] and (q[0] > p[0] or q[1] < p[1] or q[2] < p[2])
+
+    return [dataclasses.replace(r, pareto=p is not None and not any(
+        q is not None and j != i and dominates(q, p) for j, q in enumerate(pts)))
+        for i, (r, p) in enumerate(zip(records, pts))]
 
 
 # ---------------------------------------------------------------------------------------------------------- table
@@ -141,11 +133,11 @@ def _si(n: Any) -> str:
     return f"{n:.0f}"
 
 
-def table(report: dict[str, Any], peers: dict[str, Any] | None = None,
+def table(report: ProfileReport, peers: dict[str, Any] | None = None,
           quoted: tuple[QuotedRow, ...] = PAPER_TABLE1) -> str:
     """Table 1: quoted rows (marked), then ferry's measured artifacts, then the measured peers."""
-    level = report["profile"]["accuracy"]["ci_level"]
-    n_faces = report["profile"]["latency"]["faces_per_frame"]
+    level = report.profile["accuracy"]["ci_level"]
+    n_faces = report.profile["latency"]["faces_per_frame"]
     head = ["Model", "Stage", "Accuracy", f"{level}% CI (Wilson)", f"{level}% CI (normal)",
             f"Δ vs teacher [{level}% CI], McNemar p", "Size MB (MiB)", "Params", "MACs", "Face p50 / p95 / p99 ms",
             f"Frame ({n_faces} faces) p95 ms", "Peak RSS MB", "Pareto", "Verdict"]
@@ -154,23 +146,20 @@ def table(report: dict[str, Any], peers: dict[str, Any] | None = None,
         rows.append("| " + " | ".join([
             f"{q.name} †", "paper", f"{q.accuracy:.4f}", "—", "—", "—", f"{q.size_mb:,.1f} (as quoted)", "—", "—",
             "—", "—", "—", "", f"*{QUOTED}*"]) + " |")
-    for r in report["artifacts"]:
-        a = r.get("accuracy") or {}
-        t = r.get("vs_teacher")
-        nan = {"median_ms": None, "p95_ms": None, "p99_ms": None}
-        f, fr = r["latency"].get("face", nan), r["latency"].get("frame", nan)
-        v = r["verdict"]
-        verdict = "**pass**" if v["verdict"] == "pass" else f"fail ({len(v['violations'])})"
+    for r in report.artifacts:
+        a, t, L, v = r.accuracy, r.vs_teacher, r.latency, r.verdict
+        f, fr = (None, None) if L is None else (L.face, L.frame)
+        ci, nci = (a.ci(level), a.normal_ci(level)) if a else (None, None)
+        verdict = "**pass**" if v.passed else f"fail ({len(v.violations)})"
         rows.append("| " + " | ".join([
-            f"`{r['name']}`", r["stage"], _f(a.get("accuracy"), ".4f"),
-            f"[{_f(a.get(f'ci{level}_low'), '.4f')}, {_f(a.get(f'ci{level}_high'), '.4f')}]" if a else "—",
-            f"[{_f(a.get(f'normal_ci{level}_low'), '.4f')}, {_f(a.get(f'normal_ci{level}_high'), '.4f')}]"
-            if a else "—",
-            (f"{t['diff']:+.4f} [{t[f'diff_ci{level}_low']:+.4f}, {t[f'diff_ci{level}_high']:+.4f}], "
-             f"p={t['mcnemar_p']:.2g}") if t else ("reference" if r["stage"] == "teacher" else "—"),
-            f"{r['size']['mb']:.3f} ({r['size']['mib']:.3f})", _si(r.get("params")), _si(r.get("macs")),
-            f"{_f(f['median_ms'], '.2f')} / {_f(f['p95_ms'], '.2f')} / {_f(f['p99_ms'], '.2f')}",
-            _f(fr["p95_ms"], ".2f"), _f(r.get("rss_peak_mb"), ".0f"), "★" if r.get("pareto") else "", verdict]) + " |")
+            f"`{r.name}`", r.stage, _f(a and a.accuracy, ".4f"),
+            f"[{_f(ci[0], '.4f')}, {_f(ci[1], '.4f')}]" if a else "—",
+            f"[{_f(nci[0], '.4f')}, {_f(nci[1], '.4f')}]" if a else "—",
+            (f"{t.diff:+.4f} [{t.ci(level)[0]:+.4f}, {t.ci(level)[1]:+.4f}], p={t.mcnemar_p:.2g}") if t
+            else ("reference" if r.stage == "teacher" else "—"),
+            f"{r.size.mb:.3f} ({r.size.mib:.3f})", _si(r.params), _si(r.macs),
+            f"{_f(f and f.median_ms, '.2f')} / {_f(f and f.p95_ms, '.2f')} / {_f(f and f.p99_ms, '.2f')}",
+            _f(fr and fr.p95_ms, ".2f"), _f(r.rss_peak_mb, ".0f"), "★" if r.pareto else "", verdict]) + " |")
     for r in _peer_rows(peers):
         a = r["accuracy"]
         L = r.get("latency") or {}
@@ -188,7 +177,7 @@ def table(report: dict[str, Any], peers: dict[str, Any] | None = None,
     return "\n".join(rows)
 
 
-def _peers_notes(report: dict[str, Any], peers: dict[str, Any] | None, level: int) -> list[str]:
+def _peers_notes(report: ProfileReport, peers: dict[str, Any] | None, level: int) -> list[str]:
     """What the quoted and peer rows are, where they came from, and whether they share the artifacts' data."""
     lines = [f"† {QUOTED}: figures from the paper's Table 1 (FER2013 PublicTest) as quoted; no CI, latency, RSS or "
              f"gate for them, and their sizes are the paper's MB."]
@@ -211,23 +200,23 @@ def _peers_notes(report: dict[str, Any], peers: dict[str, Any] | None, level: in
     if peers.get("subset"):
         lines.append(f"**The peer rows are from a subset** ({peers['subset']['limit']} of {peers['subset']['of']} "
                      f"images): rerun bench_peers without --limit for the figures to compare.")
-    hashes = {(r.get("accuracy") or {}).get("data_hash") for r in report["artifacts"]} - {None}
+    hashes = {r.accuracy.data_hash for r in report.artifacts if r.accuracy is not None}
     if peers.get("data_hash") and hashes and peers["data_hash"] not in hashes:
         lines.append(f"**Warning:** the peers were measured on data {peers['data_hash'][:12]}, the artifacts on "
                      f"{', '.join(sorted(h[:12] for h in hashes))}: the rows are not on the same images.")
     return lines
 
 
-def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any] | None = None) -> str:
-    p = report["profile"]
+def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any] | None = None) -> str:
+    p = report.profile
     level = p["accuracy"]["ci_level"]
-    host = report["host"]
+    host = report.host
     lines = [
-        f"# Profile `{p['name']}` — {report['created']}",
+        f"# Profile `{p['name']}` — {report.created}",
         "",
-        f"Command: `{report.get('command')}`  ",
-        f"Data: `{report.get('data')}` (test split: PublicTest, the `test/` images with that file prefix)  ",
-        f"Host: {host['cpu']}, ISA {', '.join(host['isa']) or '-'}, {host['cpu_count']} CPUs; measurements pinned to "
+        f"Command: `{report.command}`  ",
+        f"Data: `{report.data}` (test split: PublicTest, the `test/` images with that file prefix)  ",
+        f"Host: {host.cpu}, ISA {', '.join(host.isa) or '-'}, {host.cpu_count} CPUs; measurements pinned to "
         f"{p['cpu']['cores']} core(s) with `intra_op_num_threads={p['cpu']['cores']}`  ",
         f"Target: {p['cpu']['model']}; ISA assumed {p['cpu']['isa_required']}, absent {p['cpu']['isa_absent']}; "
         f"verify on the robot with `{p['cpu']['verify']}`",
@@ -251,20 +240,19 @@ def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any
         "",
         *(x for line in _peers_notes(report, peers, level) for x in (line, "")),
     ]
-    rc = report.get("release_candidate")
+    rc = report.release_candidate
     lines += [f"Release candidate (highest CI lower bound, then smallest, then fastest): "
-              f"`{rc['name']}` ({rc['sha256'][:12]})" if rc else "Release candidate: none — no artifact passes.", ""]
+              f"`{rc.name}` ({rc.sha256[:12]})" if rc else "Release candidate: none — no artifact passes.", ""]
     lines += ["## Latency detail", "", "| Model | face runs | face p95 95% CI ms | model-only p95 ms | frame runs | "
               "load s | host load (1 min) |", "|---|---|---|---|---|---|---|"]
-    for r in report["artifacts"]:
-        L = r["latency"]
-        if not L.get("face"):
-            lines.append(f"| `{r['name']}` | not measured: {r.get('error', '?').splitlines()[0][:120]} | | | | | |")
+    for r in report.artifacts:
+        L = r.latency
+        if L is None:
+            lines.append(f"| `{r.name}` | not measured: {(r.error or '?').splitlines()[0][:120]} | | | | | |")
             continue
-        mo = L.get("face_model_only")
-        lines.append(f"| `{r['name']}` | {L['face']['runs']} | [{L['face']['p95_ci95_low_ms']:.2f}, "
-                     f"{L['face']['p95_ci95_high_ms']:.2f}] | {_f(mo and mo['p95_ms'], '.2f')} | "
-                     f"{L['frame']['runs']} | {L['load_s']:.2f} | {L['host']['loadavg_1m']} |")
+        mo = L.face_model_only
+        lines.append(f"| `{r.name}` | {L.face.runs} | [{L.face.p95_ci95_low_ms:.2f}, {L.face.p95_ci95_high_ms:.2f}] "
+                     f"| {_f(mo and mo.p95_ms, '.2f')} | {L.frame.runs} | {L.load_s:.2f} | {L.host.loadavg_1m} |")
     fs = p.get("frame") or {}
     if fs.get("rate_hz"):
         w, h = fs["size"]
@@ -275,29 +263,22 @@ def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any
                   "detector misses are classified from their pasted boxes, so each frame classifies the same number.",
                   "", "| Model | detector @ width | faces found / frame | detect p95 ms | classify p95 ms | "
                   "draw p95 ms | total median ms | total p95 ms |", "|---|---|---|---|---|---|---|---|"]
-        for r in report["artifacts"]:
-            pl = (r.get("latency") or {}).get("pipeline")
+        for r in report.artifacts:
+            pl = r.latency and r.latency.pipeline
             if not pl:
                 continue
-            lines.append(f"| `{r['name']}` | {pl['detector']} @ {pl['detect_width'] or w} | "
-                         f"{pl['detected_mean']:.2f} of {pl['faces']} | {pl['detect']['p95_ms']:.2f} | "
-                         f"{pl['classify']['p95_ms']:.2f} | {pl['render']['p95_ms']:.2f} | "
-                         f"{pl['total']['median_ms']:.2f} | {pl['total']['p95_ms']:.2f} |")
+            lines.append(f"| `{r.name}` | {pl.detector} @ {pl.detect_width or w} | "
+                         f"{pl.detected_mean:.2f} of {pl.faces} | {pl.detect.p95_ms:.2f} | "
+                         f"{pl.classify.p95_ms:.2f} | {pl.render.p95_ms:.2f} | "
+                         f"{pl.total.median_ms:.2f} | {pl.total.p95_ms:.2f} |")
     lines += ["", f"## Per-class recall ({level}% Wilson CI, n per class)", ""]
-    labels = None
-    for r in report["artifacts"]:
-        if r.get("accuracy"):
-            labels = list(r["accuracy"]["per_class"])
-            break
-    if labels:
+    measured = [r for r in report.artifacts if r.accuracy is not None]
+    if measured:
+        labels = list(measured[0].accuracy.per_class)
         lines += ["| Model | macro-F1 | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
-        for r in report["artifacts"]:
-            a = r.get("accuracy")
-            if not a:
-                continue
-            cells = [f"{c['recall']:.3f} [{c['ci_low']:.2f}, {c['ci_high']:.2f}] n={c['n']}"
-                     for c in a["per_class"].values()]
-            lines.append(f"| `{r['name']}` | {a['macro_f1']:.4f} | " + " | ".join(cells) + " |")
+        for r in measured:
+            cells = [f"{c.recall:.3f} [{c.ci_low:.2f}, {c.ci_high:.2f}] n={c.n}" for c in r.accuracy.per_class.values()]
+            lines.append(f"| `{r.name}` | {r.accuracy.macro_f1:.4f} | " + " | ".join(cells) + " |")
         for r in _peer_rows(peers):
             a = r["accuracy"]
             if "per_class" not in a:
@@ -308,13 +289,12 @@ def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any
     lines += ["", "## Paired comparisons (exact McNemar on discordant pairs; Wald CI of the paired difference)", "",
               "| Model | vs | n | ref only right | model only right | Δ accuracy | 95% CI | 98% CI | McNemar p |",
               "|---|---|---|---|---|---|---|---|---|"]
-    for r in report["artifacts"]:
-        for label in ("vs_teacher", "vs_parent"):
-            t = r.get(label)
+    for r in report.artifacts:
+        for what, t in (("teacher", r.vs_teacher), ("parent", r.vs_parent)):
             if t:
-                lines.append(f"| `{r['name']}` | {label[3:]} `{t['name']}` | {t['n']} | {t['a_only']} | {t['b_only']} "
-                             f"| {t['diff']:+.4f} | [{t['diff_ci95_low']:+.4f}, {t['diff_ci95_high']:+.4f}] | "
-                             f"[{t['diff_ci98_low']:+.4f}, {t['diff_ci98_high']:+.4f}] | {t['mcnemar_p']:.3g} |")
+                lines.append(f"| `{r.name}` | {what} `{t.name}` | {t.n} | {t.a_only} | {t.b_only} "
+                             f"| {t.diff:+.4f} | [{t.diff_ci95_low:+.4f}, {t.diff_ci95_high:+.4f}] | "
+                             f"[{t.diff_ci98_low:+.4f}, {t.diff_ci98_high:+.4f}] | {t.mcnemar_p:.3g} |")
     for r in _peer_rows(peers):
         t = r.get("vs_ferry")
         if t:
@@ -322,13 +302,13 @@ def markdown(report: dict[str, Any], plots: dict[str, str], peers: dict[str, Any
                          f"| {t['diff']:+.4f} | [{t['diff_ci95_low']:+.4f}, {t['diff_ci95_high']:+.4f}] | "
                          f"[{t['diff_ci98_low']:+.4f}, {t['diff_ci98_high']:+.4f}] | {t['mcnemar_p']:.3g} |")
     lines += ["", "## Gate", ""]
-    for r in report["artifacts"]:
-        v = r["verdict"]
-        lines.append(f"- `{r['name']}` ({r['sha256'][:12]}): **{v['verdict']}**")
-        for c in v["violations"]:
-            u = f" {c['unit']}" if c["unit"] else ""
-            lines.append(f"  - {c['check']}: observed {c['observed']}{u}, limit {c['limit']}{u} — {c['suggestion']}")
-        for w in v["warnings"]:
+    for r in report.artifacts:
+        v = r.verdict
+        lines.append(f"- `{r.name}` ({r.sha256[:12]}): **{'pass' if v.passed else 'fail'}**")
+        for c in v.violations:
+            u = f" {c.unit}" if c.unit else ""
+            lines.append(f"  - {c.check}: observed {c.observed}{u}, limit {c.limit}{u} — {c.suggestion}")
+        for w in v.warnings:
             lines.append(f"  - warning: {w}")
     lines += ["", "## Plots", ""] + [f"![{k}]({Path(v).name})" for k, v in plots.items()] + [""]
     return "\n".join(lines)
@@ -340,13 +320,14 @@ def _save(fig, path: Path) -> None:
         fig.savefig(tmp, format="png", dpi=130, bbox_inches="tight")
 
 
-def _x(r: dict[str, Any], xkey: str) -> float | None:
-    if xkey == "size":
-        return r["size"]["mb"]
-    if xkey == "macs":
-        return r["macs"] / 1e6 if r.get("macs") else None
-    face = (r.get("latency") or {}).get("face")
-    return face["p95_ms"] if face else None
+def _x(r: Measurement | dict[str, Any], xkey: str) -> float | None:
+    """``xkey`` of a measurement or of a peer row (a bench_peers dict)."""
+    if isinstance(r, dict):
+        face = (r.get("latency") or {}).get("face")
+        size, macs, p95 = r["size"]["mb"], r.get("macs"), face["p95_ms"] if face else None
+    else:
+        size, macs, p95 = r.size.mb, r.macs, r.latency.face.p95_ms if r.latency else None
+    return {"size": size, "macs": macs / 1e6 if macs else None, "latency": p95}[xkey]
 
 
 def _short(name: str, width: int = 38) -> str:
@@ -354,7 +335,7 @@ def _short(name: str, width: int = 38) -> str:
     return name if len(name) <= width else "…" + name[-(width - 1):]
 
 
-def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: bool,
+def _scatter(report: ProfileReport, xkey: str, xlabel: str, path: Path, log_x: bool,
              peers: dict[str, Any] | None = None, quoted: tuple[QuotedRow, ...] = ()) -> None:
     """Accuracy [CI] against ``xkey`` ("size", "latency" or "macs"). Points carry numbers, and a key beside the
     axes names them, so that artifacts close together (1-10 MB holds most of them) never overprint."""
@@ -363,10 +344,10 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    level = report["profile"]["accuracy"]["ci_level"]
-    floor = report["profile"]["accuracy"]["floor"]
-    recs = [r for r in report["artifacts"] if r.get("accuracy") and r["latency"].get("face")
-            and _x(r, xkey) is not None]
+    prof = report.profile
+    level = prof["accuracy"]["ci_level"]
+    floor = prof["accuracy"]["floor"]
+    recs = [r for r in report.artifacts if r.accuracy and r.latency and _x(r, xkey) is not None]
     n_lines = len(recs) + len(_peer_rows(peers)) + (len(quoted) if xkey == "size" else 0)
     fig, (ax, key) = plt.subplots(1, 2, figsize=(13, max(5.0, 0.8 + 0.17 * n_lines)),
                                   gridspec_kw={"width_ratios": [3.0, 2.0]})
@@ -380,16 +361,15 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
         marks.setdefault(spot, []).append((label, x, y, color))
 
     for i, r in enumerate(recs, 1):
-        a = r["accuracy"]
+        a = r.accuracy
+        lo, hi = a.ci(level)
         x = _x(r, xkey)
-        ok = r["verdict"]["verdict"] == "pass"
-        ax.errorbar([x], [a["accuracy"]], yerr=[[a["accuracy"] - a[f"ci{level}_low"]],
-                                                [a[f"ci{level}_high"] - a["accuracy"]]],
-                    fmt="*" if r.get("pareto") else "o", ms=13 if r.get("pareto") else 7, capsize=4,
-                    color="tab:green" if ok else "tab:red", ecolor="0.3", zorder=3)
-        mark(str(i), x, a["accuracy"], "black")
-        lines.append((f"{i:>2} {_short(r['name'])} ({r['stage']}) {a['accuracy'] * 100:.2f} %, {x:.3g}"
-                      f"{' ★' if r.get('pareto') else ''}", "black"))
+        ax.errorbar([x], [a.accuracy], yerr=[[a.accuracy - lo], [hi - a.accuracy]],
+                    fmt="*" if r.pareto else "o", ms=13 if r.pareto else 7, capsize=4,
+                    color="tab:green" if r.passed else "tab:red", ecolor="0.3", zorder=3)
+        mark(str(i), x, a.accuracy, "black")
+        lines.append((f"{i:>2} {_short(r.name)} ({r.stage}) {a.accuracy * 100:.2f} %, {x:.3g}"
+                      f"{' ★' if r.pareto else ''}", "black"))
     first = True
     for j, r in enumerate(_peer_rows(peers), 1):  # measured here: CI error bars, blue squares
         a = r["accuracy"]
@@ -411,24 +391,24 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
         first = False
         mark(f"Q{j}", q.size_mb, q.accuracy, "0.35")
         lines.append((f"Q{j} {_short(q.name)} (quoted) {q.accuracy * 100:.2f} %", "0.35"))
-    front = sorted((r for r in recs if r.get("pareto")), key=lambda r: _x(r, xkey))
+    front = sorted((r for r in recs if r.pareto), key=lambda r: _x(r, xkey))
     if len(front) > 1:
-        ax.plot([_x(r, xkey) for r in front], [r["accuracy"][f"ci{level}_low"] for r in front], "--",
+        ax.plot([_x(r, xkey) for r in front], [r.accuracy.ci(level)[0] for r in front], "--",
                 color="tab:blue", lw=1, label=f"Pareto frontier ({level}% lower bound)")
     ax.axhline(floor, color="tab:orange", ls=":", label=f"floor on the {level}% lower bound ({floor})")
     if xkey == "size":
-        ax.axvline(report["profile"]["budget"]["model_file_mb"] - report["profile"]["budget"]["detector_files_mb"],
+        ax.axvline(prof["budget"]["model_file_mb"] - prof["budget"]["detector_files_mb"],
                    color="tab:purple", ls=":", label="file budget")
     elif xkey == "latency":
-        ax.axvline(report["profile"]["latency"]["face_p95_ms"], color="tab:purple", ls=":", label="face p95 budget")
+        ax.axvline(prof["latency"]["face_p95_ms"], color="tab:purple", ls=":", label="face p95 budget")
     if log_x:
         ax.set_xscale("log")
-    n = recs[0]["accuracy"]["n"] if recs else 0
+    n = recs[0].accuracy.n if recs else 0
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"accuracy (n={n}), {level}% Wilson CI")
     kinds = " · blue ■ peer" if peers else ""
     kinds += " · ◇ quoted" if quoted and xkey == "size" else ""
-    ax.set_title(f"profile {report['profile']['name']}: ★ Pareto, green pass / red fail{kinds}", fontsize=10)
+    ax.set_title(f"profile {prof['name']}: ★ Pareto, green pass / red fail{kinds}", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="lower right")
     for group in marks.values():
@@ -444,13 +424,13 @@ def _scatter(report: dict[str, Any], xkey: str, xlabel: str, path: Path, log_x: 
     plt.close(fig)
 
 
-def confusion_plot(report: dict[str, Any], path: Path) -> None:
+def confusion_plot(report: ProfileReport, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    recs = [r for r in report["artifacts"] if r.get("accuracy")]
+    recs = [r for r in report.artifacts if r.accuracy]
     if not recs:
         return
     cols = min(3, len(recs))
@@ -459,8 +439,8 @@ def confusion_plot(report: dict[str, Any], path: Path) -> None:
     for ax in axes.ravel()[len(recs):]:
         ax.axis("off")
     for ax, r in zip(axes.ravel(), recs):
-        cm = np.asarray(r["accuracy"]["confusion"], dtype=float)
-        labels = r["accuracy"]["labels"]
+        cm = np.asarray(r.accuracy.confusion, dtype=float)
+        labels = r.accuracy.labels
         norm = cm / np.maximum(cm.sum(1, keepdims=True), 1)
         ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
         for i in range(cm.shape[0]):
@@ -472,14 +452,14 @@ def confusion_plot(report: dict[str, Any], path: Path) -> None:
                       fontsize=7)
         ax.set_xlabel("predicted", fontsize=8)
         ax.set_ylabel("true (n)", fontsize=8)
-        ax.set_title(f"{r['name']} ({r['stage']})\nacc {r['accuracy']['accuracy']:.4f}", fontsize=8)
+        ax.set_title(f"{r.name} ({r.stage})\nacc {r.accuracy.accuracy:.4f}", fontsize=8)
     fig.suptitle("Confusion matrices (counts; colour = row-normalised recall)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
 
 
-def write_report(report: dict[str, Any], out_dir: str | Path,
+def write_report(report: ProfileReport, out_dir: str | Path,
                  peers: str | Path | dict[str, Any] | None = None) -> dict[str, Path]:
     """Write profile.md and the plots; ``peers``: a bench_peers JSON (path or dict) whose rows join Table 1."""
     peers = load_peers(peers)
@@ -513,7 +493,7 @@ def main(argv: list[str] | None = None) -> int:
 
     setup_logging()
     try:
-        report = json.loads(Path(args.profile_json).read_text())
+        report = ProfileReport.from_dict(json.loads(Path(args.profile_json).read_text()), args.profile_json)
         paths = write_report(report, args.out or Path(args.profile_json).parent, args.peers)
     except (OSError, ValueError, KeyError) as e:
         log.error("report: %s: %s", args.profile_json, e)

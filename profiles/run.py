@@ -11,23 +11,23 @@ bad input. Writes ``OUT/profile.json`` (every figure), ``OUT/profile.md`` and th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as _dt
 import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any
 
 from ferry.config import ConfigError, setup_logging
 from ferry.data import resolve_data_dir
 from ferry.io import sha256_file, write_json_atomic
 from models.artifact import RECORD_SUFFIX, Artifact, ArtifactError
+from models.measurement import Host, Paired, ProfileReport, ReleaseCandidate
 from profiles import gate as gating
 from profiles import measure as meas
 from profiles.profile import RobotProfile, load_profile
 
 log = logging.getLogger(__name__)
-FORMAT = "ferry.profile/1"
 
 
 def discover(roots: list[Path]) -> list[Artifact]:
@@ -69,56 +69,54 @@ def with_references(arts: list[Artifact], index: list[Artifact]) -> list[Artifac
 
 def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Path | None, out_dir: Path,
                       profile_path: Path | None = None, command: str | None = None,
-                      tta: str = "none", embedded: bool = False) -> dict[str, Any]:
-    """Measure, pair and gate every artifact; returns the report dict (also written as OUT/profile.json)."""
+                      tta: str = "none", embedded: bool = False) -> ProfileReport:
+    """Measure, pair and gate every artifact; returns the report (also written as OUT/profile.json)."""
     from tqdm import tqdm
 
     work = out_dir / "work"
     arts = sorted(arts, key=lambda a: (len(a.lineage), a.name))  # teachers first, then their descendants
-    records = []
+    measured = []
     for art in tqdm(arts, desc="profile", unit="artifact", file=sys.stderr):
         try:
-            records.append(meas.measure(art, profile, data_dir, work, tta))
+            measured.append(meas.measure(art, profile, data_dir, work, tta))
         except meas.MeasureError as e:  # one broken artifact must not hide the others' figures
             log.error("profile: %s: %s", art.name, e)
-            records.append(meas.failed_record(art, str(e)))
-    by_sha = {r["sha256"]: r for r in records}
-    for r in records:
-        a = next(x for x in arts if x.sha256 == r["sha256"])
+            measured.append(meas.failed_record(art, str(e)))
+    by_sha = {r.sha256: r for r in measured}
+    records = []
+    for r in measured:
+        a = next(x for x in arts if x.sha256 == r.sha256)
         t_sha, p_sha = teacher_of(a), a.parent_sha256
         pairs = {}
         for label, sha in (("teacher", t_sha), ("parent", p_sha)):
             ref = by_sha.get(sha) if sha else None
-            if ref is not None and "preds" in ref and "preds" in r:
-                pairs[label] = {"name": ref["name"], "stage": ref["stage"], "sha256": sha,
-                                **meas.paired(ref["preds"], r["preds"])}
-        r["vs_teacher"], r["vs_parent"] = pairs.get("teacher"), pairs.get("parent")
-        v = gating.gate(r, profile, r["vs_teacher"], r["vs_parent"], teacher_expected=t_sha is not None,
+            if ref is not None and ref.preds and r.preds:
+                pairs[label] = Paired(name=ref.name, stage=ref.stage, sha256=sha, **meas.paired(ref.preds, r.preds))
+        v = gating.gate(r, profile, pairs.get("teacher"), pairs.get("parent"), teacher_expected=t_sha is not None,
                         parent_expected=p_sha is not None and profile.accuracy.max_drop_vs_parent is not None
                         and p_sha in by_sha, embedded=embedded)
-        r["verdict"] = v.to_dict()
-        log.info("gate: %s: %s", r["name"], v.summary())
+        records.append(dataclasses.replace(r, vs_teacher=pairs.get("teacher"), vs_parent=pairs.get("parent"),
+                                           verdict=v))
+        log.info("gate: %s: %s", r.name, v.summary())
         for w in v.warnings:
-            log.warning("gate: %s: %s", r["name"], w)
+            log.warning("gate: %s: %s", r.name, w)
     from profiles.report import pareto
 
-    pareto(records)
+    records = pareto(records)
     chosen = gating.best(records, profile.accuracy.ci_level)
-    report = {
-        "format": FORMAT,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "profile": {"name": profile.name, "file": str(profile_path) if profile_path else None,
-                    "sha256": sha256_file(profile_path) if profile_path else None, **profile.to_dict()},
-        "data": str(data_dir) if data_dir else None,
-        "embedded_default": embedded,
-        "host": meas.host_info(profile.cpu.cores),
-        "command": command,
-        "tta": tta,
-        "artifacts": records,
-        "release_candidate": None if chosen is None else {"name": chosen["name"], "sha256": chosen["sha256"],
-                                                          "path": chosen["path"]},
-    }
-    write_json_atomic(out_dir / "profile.json", report)
+    report = ProfileReport(
+        created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        profile={"name": profile.name, "file": str(profile_path) if profile_path else None,
+                 "sha256": sha256_file(profile_path) if profile_path else None, **profile.to_dict()},
+        data=str(data_dir) if data_dir else None,
+        embedded_default=embedded,
+        host=Host.from_dict(meas.host_info(profile.cpu.cores), "this host"),
+        command=command,
+        tta=tta,
+        artifacts=records,
+        release_candidate=None if chosen is None else ReleaseCandidate(chosen.name, chosen.sha256, chosen.path),
+    )
+    write_json_atomic(out_dir / "profile.json", report.to_dict())
     return report
 
 
@@ -177,20 +175,17 @@ def main(argv: list[str] | None = None) -> int:
         for p in paths.values():
             shutil.copyfile(p, pub / p.name)
         log.info("profile: published %s to %s", ", ".join(p.name for p in paths.values()), pub)
-    passed = [r["name"] for r in report["artifacts"] if r["verdict"]["verdict"] == "pass"]
-    log.info("profile: %d/%d artifacts pass %s; report %s", len(passed), len(report["artifacts"]), profile.name,
+    passed = [r.name for r in report.artifacts if r.passed]
+    log.info("profile: %d/%d artifacts pass %s; report %s", len(passed), len(report.artifacts), profile.name,
              paths["markdown"])
+    rc = report.release_candidate
     print(json.dumps({"report": str(out / "profile.json"), "markdown": str(paths["markdown"]), "passed": passed,
-                      "release_candidate": report["release_candidate"], "embedded_default": embedded}))
-    rc = report["release_candidate"]
+                      "release_candidate": None if rc is None else rc.to_dict(), "embedded_default": embedded}))
     if rc is not None:
-        log.info("profile: would ship %s (%s)%s", rc["name"], rc["path"],
+        log.info("profile: would ship %s (%s)%s", rc.name, rc.path,
                  " — measured on the EMBEDDED DEFAULT: run with --data FER2013 before releasing" if embedded else "")
     if not passed:
-        verdicts = [gating.Verdict(r["name"], r["sha256"], False,
-                                   tuple(gating.Check(**c) for c in r["verdict"]["checks"]))
-                    for r in report["artifacts"]]
-        log.error("%s", gating.GateError(profile.name, verdicts))
+        log.error("%s", gating.GateError(profile.name, [r.verdict for r in report.artifacts]))
         return 1
     return 0
 

@@ -20,6 +20,9 @@ from ferry_robot.preprocess import Preprocess
 from models.artifact import Artifact
 
 PRE = Preprocess(size=(48, 48), color="gray", interpolation="area", scale=1 / 255, mean=(0.5,), std=(0.25,))
+# profile.json of a real run on FER2013 PublicTest (flip TTA, 2 AVX2 cores) cut to three records: the torch teacher
+# fer_vgg_w48.fer2013, its pruned int8 ONNX (passes, paired with both references) and a file that is not ONNX
+RECORDED_REPORT = Path(__file__).parent / "fixtures" / "profile_report.json"
 LEVELS = np.array([30, 62, 94, 126, 158, 190, 222], float)  # class k's mean pixel
 
 

@@ -1,46 +1,51 @@
 """Gate verdicts: constructed measurement records (every limit, observed value, limit, suggestion) and the fixture
 chain measured end to end by profiles.run (subprocess measurements, report, plots, exit codes)."""
 
-import copy
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from profile_fixtures import chain, fer_dir, profiled, write_profile  # noqa: F401  (pytest fixtures)
+from models.measurement import Measurement, Paired, Verdict
+from profile_fixtures import RECORDED_REPORT, chain, fer_dir, profiled, write_profile  # noqa: F401  (pytest fixtures)
 from profiles import gate, run
 from profiles.profile import load_profile
 from profiles.report import pareto
 
-TIAGO = load_profile(Path(__file__).parents[1] / "profiles" / "tiago_pp.toml")
+TIAGO = load_profile(Path(__file__).parents[2] / "profiles" / "tiago_pp.toml")
 LABELS = ["angry", "disgust", "fear", "happy", "sad", "surprise", "neutral"]
 
 
-def record(**over):
+def record(**over) -> Measurement:
+    """The recorded int8 measurement with round figures that pass TIAGO; ``a__b=v`` sets the nested key a.b first."""
     per_class = {k: {"n": 56 if k == "disgust" else 500, "correct": 0, "recall": 0.6, "ci_low": 0.5, "ci_high": 0.7,
                      "ci95_low": 0.52, "ci95_high": 0.68} for k in LABELS}
-    r = {"name": "m", "sha256": "ab" * 32, "kind": "onnx", "stage": "int8",
-         "size": {"bytes": 2_000_000, "mb": 2.0, "mib": 1.907, "files": ["m.onnx"]},
-         "rss_peak_mb": 120.0,
-         "latency": {"face": {"p95_ms": 3.0, "median_ms": 2.0, "p99_ms": 4.0},
-                     "frame": {"p95_ms": 9.0, "faces": 4},
-                     "pipeline": {"total": {"p95_ms": 20.0, "median_ms": 16.0}, "detector": "yunet", "faces": 4,
-                                  "detected_mean": 4.0, "faces_source": "FER2013 test faces"},
-                     "host": {"cpu": "AMD EPYC", "isa": ["avx2", "fma"], "pinned": [0, 1], "loadavg_1m": 0.1}},
-         "accuracy": {"n": 3589, "accuracy": 0.66, "ci98_low": 0.641, "ci98_high": 0.679, "ci95_low": 0.645,
-                      "ci95_high": 0.675, "per_class": per_class}}
+    r = json.loads(RECORDED_REPORT.read_text())["artifacts"][1]
+    del r["verdict"]
+    r.update(name="m", sha256="ab" * 32, kind="onnx", stage="int8", rss_peak_mb=120.0, vs_teacher=None,
+             vs_parent=None, size={"bytes": 2_000_000, "mb": 2.0, "mib": 1.907, "files": ["m.onnx"]})
+    lat = r["latency"]
+    lat["face"].update(p95_ms=3.0, median_ms=2.0, p99_ms=4.0)
+    lat["frame"].update(p95_ms=9.0, faces=4)
+    lat["pipeline"]["total"].update(p95_ms=20.0, median_ms=16.0)
+    lat["pipeline"].update(detector="yunet", faces=4, detected_mean=4.0, faces_source="FER2013 test faces")
+    lat["host"].update(cpu="AMD EPYC", isa=["avx2", "fma"], pinned=[0, 1], loadavg_1m=0.1)
+    r["accuracy"].update(n=3589, accuracy=0.66, ci98_low=0.641, ci98_high=0.679, ci95_low=0.645, ci95_high=0.675,
+                         per_class=per_class)
     for k, v in over.items():
         node = r
         *path, last = k.split("__")
         for p in path:
             node = node[p]
         node[last] = v
-    return r
+    return Measurement.from_dict(r, "test record")
 
 
-def pair(diff, lo98, lo95=None, p=0.01):
-    return {"diff": diff, "diff_ci98_low": lo98, "diff_ci98_high": diff + (diff - lo98),
-            "diff_ci95_low": lo95 if lo95 is not None else lo98, "diff_ci95_high": 0.0, "mcnemar_p": p}
+def pair(diff, lo98, lo95=None, p=0.01) -> Paired:
+    return Paired(name="ref", stage="teacher", sha256="cd" * 32, n=3589, a_only=100, b_only=60, diff=diff,
+                  diff_ci95_low=lo95 if lo95 is not None else lo98, diff_ci95_high=0.0, diff_ci98_low=lo98,
+                  diff_ci98_high=diff + (diff - lo98), mcnemar_p=p, unmatched=0, agreement=0.9)
 
 
 def test_passing_record():
@@ -53,10 +58,11 @@ def test_passing_record():
 
 
 def test_every_violation_listed_with_observed_limit_and_suggestion():
-    r = record(size__mb=160.0, rss_peak_mb=900.0, latency__face__p95_ms=40.0, latency__frame__p95_ms=120.0,
-               latency__pipeline__total__p95_ms=41.0, accuracy__ci98_low=0.55)
     # 6/56 disgust faces: even the upper end of the 98 % CI is below the 0.25 floor (tiago_pp gates on ci_high)
-    r["accuracy"]["per_class"]["disgust"].update(recall=6 / 56, ci_low=0.040, ci_high=0.245)
+    r = record(size__mb=160.0, rss_peak_mb=900.0, latency__face__p95_ms=40.0, latency__frame__p95_ms=120.0,
+               latency__pipeline__total__p95_ms=41.0, accuracy__ci98_low=0.55,
+               accuracy__per_class__disgust__recall=6 / 56, accuracy__per_class__disgust__ci_low=0.040,
+               accuracy__per_class__disgust__ci_high=0.245)
     v = gate.gate(r, TIAGO, pair(-0.05, -0.065), pair(-0.03, -0.04), teacher_expected=True, parent_expected=True)
     assert not v.passed
     bad = {c.check.split(" (")[0]: c for c in v.violations}
@@ -82,8 +88,7 @@ def test_drop_gated_on_upper_bound_not_point():
 
 
 def test_missing_inputs_fail_rather_than_pass():
-    r = record(kind="torch")
-    del r["accuracy"]
+    r = record(kind="torch", accuracy=None)
     v = gate.gate(r, TIAGO, None, None, teacher_expected=True)
     names = [c.check for c in v.violations]
     assert "runtime" in names and "accuracy" in names and "paired drop vs teacher" in names
@@ -93,8 +98,7 @@ def test_missing_inputs_fail_rather_than_pass():
 
 
 def test_whole_frame_budget_is_checked_and_unmeasured_fails():
-    r = record()
-    del r["latency"]["pipeline"]
+    r = record(latency__pipeline=None)
     v = gate.gate(r, TIAGO, None, None)
     assert [(c.check.split(" (")[0], c.observed) for c in v.violations] == [("whole frame at 30 Hz", "not measured")]
     # a detector that falls back (no cv2.FaceDetectorYN) or misses pasted faces is said, not hidden
@@ -108,8 +112,8 @@ def test_whole_frame_budget_is_checked_and_unmeasured_fails():
 
 
 def test_host_warnings_and_isa_limit():
-    r = record(latency__host={"cpu": "Xeon", "isa": ["avx2", "fma", "avx512f", "avx512_vnni"], "pinned": [0],
-                              "loadavg_1m": 3.0})
+    r = record(latency__host__cpu="Xeon", latency__host__isa=["avx2", "fma", "avx512f", "avx512_vnni"],
+               latency__host__pinned=[0], latency__host__loadavg_1m=3.0)
     v = gate.gate(r, TIAGO, None, None)
     assert v.passed and len(v.warnings) == 3
     assert any("avx512_vnni" in w and "VNNI" in w for w in v.warnings)
@@ -120,19 +124,19 @@ def test_host_warnings_and_isa_limit():
 
 
 def test_ranking_and_pareto():
-    a = record(name="a", sha256="a" * 64, accuracy__ci98_low=0.65)
-    b = record(name="b", sha256="b" * 64, accuracy__ci98_low=0.65, size__bytes=1_000_000, size__mb=1.0)
-    c = record(name="c", sha256="c" * 64, accuracy__ci98_low=0.70)  # best, but fails
-    d = record(name="d", sha256="d" * 64, accuracy__ci98_low=0.60, size__mb=0.5, latency__face__p95_ms=1.0)
-    for r, ok in ((a, True), (b, True), (c, False), (d, True)):
-        r["verdict"] = {"verdict": "pass" if ok else "fail"}
-    assert gate.best([a, b, c, d])["name"] == "b"  # ties on the lower bound: smaller file wins
-    e = copy.deepcopy(b)
-    e.update(name="e", sha256="e" * 64)
-    e["latency"]["face"]["p95_ms"] = 1.5
-    assert gate.best([a, b, e])["name"] == "e"  # then faster
+    def gated(ok: bool, **over) -> Measurement:
+        r = record(**over)
+        return replace(r, verdict=Verdict(r.name, r.sha256, ok))
+
+    a = gated(True, name="a", sha256="a" * 64, accuracy__ci98_low=0.65)
+    b = gated(True, name="b", sha256="b" * 64, accuracy__ci98_low=0.65, size__bytes=1_000_000, size__mb=1.0)
+    c = gated(False, name="c", sha256="c" * 64, accuracy__ci98_low=0.70)  # best, but fails
+    d = gated(True, name="d", sha256="d" * 64, accuracy__ci98_low=0.60, size__mb=0.5, latency__face__p95_ms=1.0)
+    assert gate.best([a, b, c, d]).name == "b"  # ties on the lower bound: smaller file wins
+    e = replace(b, name="e", sha256="e" * 64, latency=replace(b.latency, face=replace(b.latency.face, p95_ms=1.5)))
+    assert gate.best([a, b, e]).name == "e"  # then faster
     assert gate.best([c]) is None
-    front = {r["name"] for r in pareto([a, b, c, d])}
+    front = {r.name for r in pareto([a, b, c, d]) if r.pareto}
     assert front == {"b", "c", "d"}  # a is dominated by b (same bound, smaller, same latency)
 
 
@@ -215,13 +219,13 @@ def test_broken_artifact_fails_alone(tmp_path, chain, fer_dir):
 
 @pytest.mark.slow
 def test_profile_under_flip_tta_measures_what_the_robot_runs(tmp_path, chain, fer_dir):
-    """--tta flip: accuracy is the flip-averaged prediction (as profiles.evaluate computes it), the record and the
+    """--tta flip: accuracy is the flip-averaged prediction (as models.predict computes it), the record and the
     released manifest say so, and the robot's reader gets the same mode."""
     import numpy as np
 
     from export import release
     from ferry.data import load_folder
-    from profiles.evaluate import load_predictor, predict
+    from models.predict import load_predictor, predict
     from ferry_robot.bundle import load_bundle
 
     prof = write_profile(tmp_path / "fast.toml")

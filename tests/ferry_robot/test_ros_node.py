@@ -35,7 +35,7 @@ if shutil.which("rosmaster") is None:  # pragma: no cover
     pytest.skip("rosmaster not installed (apt-get install python3-rosmaster)", allow_module_level=True)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-REPO = os.path.dirname(HERE)
+REPO = os.path.dirname(os.path.dirname(HERE))
 # robot38 runs these tests against the installed ferry-robot wheel: then the node must not import the checkout
 INSTALLED = os.environ.get("FERRY_ROBOT_INSTALLED") == "1"
 RUNTIME_PATH = [] if INSTALLED else [REPO]

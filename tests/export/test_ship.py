@@ -25,7 +25,7 @@ from export.ship import ShipConfig, ShipError, ShipInputError, rollback, ship, s
 from ferry_robot import LABELS
 from ferry_robot.bundle import load_bundle
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SSHD = Path("/usr/sbin/sshd")
 # the robot's Python for the loopback "robots": this interpreter with this checkout's ferry_robot
 ROBOT_PY = shlex.join(["env", f"PYTHONPATH={REPO}", sys.executable])

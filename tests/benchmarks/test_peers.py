@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 USER_CACHE = os.environ.get("FERRY_CACHE_DIR") or str(Path.home() / ".cache" / "ferry")  # before conftest's
 

@@ -19,7 +19,7 @@ from ferry_robot.preprocess import Preprocess
 from models import registry
 from optimize import augment, trainer
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _data(n: int = 96, seed: int = 0):

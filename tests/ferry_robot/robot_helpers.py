@@ -1,4 +1,4 @@
-"""Shared helpers of the robot-runtime tests (tests/test_robot_*.py).
+"""Shared helpers of the robot-runtime tests (tests/ferry_robot/test_*.py).
 
 Kept out of conftest.py so the Python 3.8 session (``--noconftest``) runs the same tests with only numpy, opencv
 and onnxruntime. FER2013 comes from ``FER2013_DIR``; tests that need real faces skip with a reason without it.
@@ -16,8 +16,9 @@ from ferry_robot.compose import background, fer_dir, load_faces
 from ferry_robot.detect import DetectConfig, HaarDetector, iou, yunet_support
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-TINY_BUNDLE = os.path.join(HERE, "fixtures", "tiny_bundle")
-GRACE = os.path.join(HERE, "fixtures", "grace_hopper.jpg")  # matplotlib's sample photograph (public domain)
+FIXTURES = os.path.join(os.path.dirname(HERE), "fixtures")
+TINY_BUNDLE = os.path.join(FIXTURES, "tiny_bundle")
+GRACE = os.path.join(FIXTURES, "grace_hopper.jpg")  # matplotlib's sample photograph (public domain)
 GRACE_BOX = (183, 120, 170, 213)  # her face in GRACE (YuNet's box, checked by eye: brow to chin, ear to ear)
 NO_FER = "real FER2013 not available: set FER2013_DIR (CI: ../shared/data/fer2013)"
 

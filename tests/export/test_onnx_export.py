@@ -14,6 +14,7 @@ from ferry_robot import LABELS
 from export import onnx_export as E
 from models.artifact import Artifact
 from models.checkpoint import load_model
+from models.predict import OnnxPredictor
 from compress_helpers import PRE, faces, tiny_artifact
 
 
@@ -55,9 +56,9 @@ def test_metadata_props_read_back(exported, src):
 
 
 def test_dynamic_batch_runs(exported, crops):
-    sess = E.session(exported.path)
+    runtime = OnnxPredictor(exported.path, PRE)
     for n in (1, 3, 7):
-        assert E.run_onnx(sess, PRE(list(crops[:n]))).shape == (n, 7)
+        assert runtime.scores(PRE(list(crops[:n]))).shape == (n, 7)
 
 
 def test_parity_fails_loudly_on_a_corrupted_weight(exported, src, crops, tmp_path):
@@ -70,7 +71,7 @@ def test_parity_fails_loudly_on_a_corrupted_weight(exported, src, crops, tmp_pat
     onnx.save(m, str(bad))
     model, _ = load_model(src.path)
     with pytest.raises(E.ParityError) as e:
-        E.check_parity(model, bad, PRE(list(crops)))
+        E.check_parity(model, bad, PRE, PRE(list(crops)))
     msg = str(e.value)
     assert "max |logit diff|" in msg and "top-1 agreement" in msg  # every failed check, in one error
     assert len(e.value.violations) >= 2 and e.value.report["max_abs_diff"] > 1e-2
@@ -86,7 +87,7 @@ def test_external_data_path(src, crops, tmp_path):
     graph_only = onnx.load(str(art.path), load_external_data=False)
     assert any(t.data_location == onnx.TensorProto.EXTERNAL for t in graph_only.graph.initializer)
     assert E.read_metadata(art.path)["parent_sha256"] == src.sha256
-    out = E.run_onnx(E.session(art.path), PRE(list(crops[:4])))  # ORT finds the data file beside the graph
+    out = OnnxPredictor(art.path, PRE).batch_scores(PRE(list(crops[:4])))  # ORT finds the data file beside the graph
     assert out.shape == (4, 7) and art.metrics["parity"]["max_abs_diff"] < 1e-4
     # re-exporting below the threshold removes the stale data file
     E.export(src, E.ExportConfig(name="ext", parity_n=8), tmp_path, faces=crops[:8])

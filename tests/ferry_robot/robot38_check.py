@@ -6,11 +6,11 @@
    OpenCV has ``cv2.FaceDetectorYN`` (YuNet, the default detector) and loads the vendored model with it.
    With FERRY_ROBOT_INSTALLED=1 (``nox -s robot38``) it checks the installed ``ferry-robot`` wheel, not the
    checkout: the checkout is kept off ``sys.path`` and the ROS node's subprocess.
-3. Runs the runtime tests (tests/test_robot_*.py) without conftest.py (the training suite's). The ROS tests run
+3. Runs the runtime tests (tests/ferry_robot/test_*.py) without conftest.py (the training suite's). The ROS tests run
    too when rospy imports (Debian's rospy is pure Python: the nox session adds it with a debian-ros.pth) and skip
    with the reason otherwise; the training-parity test skips (no torch here).
 
-    python tests/robot38_check.py [extra pytest args]     # nox -s robot38
+    python tests/ferry_robot/robot38_check.py [extra pytest args]     # nox -s robot38
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import sys
 from typing import List, Optional
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-REPO = os.path.dirname(HERE)
+REPO = os.path.dirname(os.path.dirname(HERE))
 FORBIDDEN = ("torch", "onnx", "tqdm", "timm", "ferry", "optimize", "export", "profiles", "models")
 
 
@@ -62,7 +62,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         print("robot38: {}: the runtime falls back to the Haar cascade".format(reason))
     import pytest
 
-    tests = sorted(os.path.join(HERE, f) for f in os.listdir(HERE) if f.startswith("test_robot_") and f.endswith(".py"))
+    tests = sorted(os.path.join(HERE, f) for f in os.listdir(HERE) if f.startswith("test_") and f.endswith(".py"))
     return int(pytest.main(["--noconftest", "-p", "no:cacheprovider",  # every runtime test, ROS ones included
                             "--rootdir", REPO, "-c", os.path.join(REPO, "pyproject.toml")] + tests +
                            list(sys.argv[1:] if argv is None else argv)))

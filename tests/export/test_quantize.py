@@ -12,6 +12,7 @@ import pytest
 
 from export import onnx_export as E
 from export import quantize as Q
+from models.predict import OnnxPredictor
 from compress_helpers import PRE, faces, tiny_artifact
 
 # The tiny fixture net (8/16 channels, trained 40 steps on drawn faces) must agree with its fp32 parent on at least
@@ -51,8 +52,8 @@ def test_int8_agrees_with_fp32(int8, fp32, fixture_faces):
     assert m["agreement_with_parent"] >= MIN_AGREEMENT and m["eval_n"] == 192
     # independent recomputation of the agreement from the two files
     x = PRE(list(fixture_faces[1]))
-    f = E.run_onnx(E.session(fp32.path), x).argmax(1)
-    q = E.run_onnx(E.session(int8.path), x).argmax(1)
+    f = OnnxPredictor(fp32.path, PRE).batch_scores(x).argmax(1)
+    q = OnnxPredictor(int8.path, PRE).batch_scores(x).argmax(1)
     assert abs(float((f == q).mean()) - m["agreement_with_parent"]) < 1e-9
 
 

@@ -11,10 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.bench_peers import FORMAT, accuracy_block  # noqa: E402
+from models.measurement import ProfileReport  # noqa: E402
+from profile_fixtures import RECORDED_REPORT  # noqa: E402
 from profiles import report as rep  # noqa: E402
 from profiles.profile import load_profile  # noqa: E402
 
@@ -37,16 +39,22 @@ def _latency(p95: float) -> dict:
             "host": {"loadavg_1m": 0.2, "cpu": "Test CPU", "isa": ["avx2", "fma"]}}
 
 
-def fake_report() -> dict:
-    art = {"name": "fer_vgg_w32.fer2013.int8", "stage": "int8", "kind": "onnx", "sha256": "ab" * 32,
-           "size": {"bytes": 1_211_155, "mb": 1.211155, "mib": 1.155, "files": ["m.onnx"]}, "params": 1_150_000,
-           "macs": 150_000_000, "rss_peak_mb": 110.0, "latency": _latency(3.3), "accuracy": _acc(0),
-           "vs_teacher": None, "vs_parent": None, "pareto": True,
-           "verdict": {"verdict": "pass", "violations": [], "warnings": []}}
-    return {"format": "ferry.profile/1", "created": "2026-12-13T00:00:00+00:00",
-            "profile": {"name": TIAGO.name, **TIAGO.to_dict()}, "data": "fer2013",
-            "host": {"cpu": "Test CPU", "isa": ["avx2", "fma"], "cpu_count": 2}, "command": "python -m profiles.run",
-            "artifacts": [art], "release_candidate": {"name": art["name"], "sha256": art["sha256"], "path": "m.onnx"}}
+def fake_report() -> ProfileReport:
+    """The recorded report cut to its int8 record, renamed, with the figures the peers are compared with."""
+    d = json.loads(RECORDED_REPORT.read_text())
+    art = d["artifacts"][1]
+    art.update(name="fer_vgg_w32.fer2013.int8", sha256="ab" * 32, params=1_150_000, macs=150_000_000,
+               rss_peak_mb=110.0, vs_teacher=None, vs_parent=None, pareto=True,
+               size={"bytes": 1_211_155, "mb": 1.211155, "mib": 1.155, "files": ["m.onnx"]})
+    art["accuracy"].update(_acc(0))
+    art["verdict"].update(name=art["name"], sha256=art["sha256"])
+    for key in ("face", "frame"):
+        art["latency"][key].update(_latency(3.3)[key])
+    d.update(created="2026-12-13T00:00:00+00:00", profile={"name": TIAGO.name, **TIAGO.to_dict()}, data="fer2013",
+             command="python -m profiles.run", artifacts=[art],
+             release_candidate={"name": art["name"], "sha256": art["sha256"], "path": "m.onnx"})
+    d["host"].update(cpu="Test CPU", isa=["avx2", "fma"], cpu_count=2)
+    return ProfileReport.from_dict(d, "fake report")
 
 
 def fake_peers(subset: bool = False) -> dict:
@@ -134,7 +142,7 @@ def test_load_peers_names_every_problem(tmp_path):
 
 
 def test_rerender_cli(tmp_path, capsys):
-    (tmp_path / "profile.json").write_text(json.dumps(fake_report()))
+    (tmp_path / "profile.json").write_text(json.dumps(fake_report().to_dict()))
     (tmp_path / "peers.json").write_text(json.dumps(fake_peers()))
     assert rep.main([str(tmp_path / "profile.json"), "--peers", str(tmp_path / "peers.json")]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+from models import predict as predict_mod
+from models.predict import PredictError
+from profiles import ensemble as ens
 from profiles import evaluate
 from ferry.data import load_folder
 from ferry_robot import tta
@@ -19,7 +22,7 @@ from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from tests.conftest import write_kaggle_folder
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 LABELS = ["angry", "disgust", "fear", "happy", "sad", "surprise", "neutral"]
 
 
@@ -59,7 +62,7 @@ def test_merge_is_the_mean_over_views_and_rejects_bad_shapes() -> None:
 @pytest.mark.parametrize("mode", ["flip", "tencrop"])
 def test_predict_under_tta_equals_the_hand_average_over_the_views(tmp_path: Path, mode: str) -> None:
     ck = _tiny(tmp_path)
-    pred = evaluate.load_predictor(ck)
+    pred = predict_mod.load_predictor(ck)
     faces = np.random.default_rng(1).integers(0, 256, (5, 48, 48), dtype=np.uint8)
     model, _ = checkpoint.load_model(ck)
     pre = Preprocess()
@@ -76,14 +79,14 @@ def test_predict_under_tta_equals_the_hand_average_over_the_views(tmp_path: Path
         with torch.no_grad():
             logits = model(torch.from_numpy(pre.normalize(np.stack(crops)))).numpy()
         hand.append(logits.mean(0))
-    np.testing.assert_allclose(evaluate.predict(pred, faces, mode), np.stack(hand), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(predict_mod.predict(pred, faces, mode), np.stack(hand), rtol=1e-5, atol=1e-5)
     # and TTA really changes the outputs (a check that could not fail would be worthless)
-    assert not np.allclose(evaluate.predict(pred, faces, mode), evaluate.predict(pred, faces, "none"))
+    assert not np.allclose(predict_mod.predict(pred, faces, mode), predict_mod.predict(pred, faces, "none"))
 
 
 def test_ensemble_is_the_weighted_mean_of_probabilities(tmp_path: Path) -> None:
     a, b = _tiny(tmp_path, 0, "a"), _tiny(tmp_path, 1, "b")
-    pa, pb = evaluate.load_predictor(a), evaluate.load_predictor(b)
+    pa, pb = predict_mod.load_predictor(a), predict_mod.load_predictor(b)
     faces = np.random.default_rng(2).integers(0, 256, (6, 48, 48), dtype=np.uint8)
 
     def prob(p):
@@ -92,7 +95,7 @@ def test_ensemble_is_the_weighted_mean_of_probabilities(tmp_path: Path) -> None:
         return e / e.sum(1, keepdims=True)
 
     want = np.log(0.75 * prob(pa) + 0.25 * prob(pb))
-    got = evaluate.ensemble_scores([pa, pb], faces, "none", [3, 1])
+    got = ens.ensemble_scores([pa, pb], faces, "none", [3, 1])
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
@@ -109,9 +112,9 @@ def test_evaluate_cli_reports_every_tta_mode_and_ensembles(tmp_path: Path) -> No
     assert r["tta"] == "flip" and set(r["by_tta"]) == {"flip", "none"}
     assert r["ensemble"]["weights"] == pytest.approx([2 / 3, 1 / 3])
     d = load_folder(root, subdirs=("test",), progress=False)
-    preds = [evaluate.load_predictor(a), evaluate.load_predictor(b)]
+    preds = [predict_mod.load_predictor(a), predict_mod.load_predictor(b)]
     for mode in ("flip", "none"):
-        acc = float((evaluate.ensemble_scores(preds, d.images, mode, [2, 1]).argmax(1) == d.labels).mean())
+        acc = float((ens.ensemble_scores(preds, d.images, mode, [2, 1]).argmax(1) == d.labels).mean())
         assert r["by_tta"][mode]["accuracy"] == pytest.approx(acc)
     assert r["accuracy"] == r["by_tta"]["flip"]["accuracy"]
 
@@ -144,12 +147,12 @@ def test_a_bit_flipped_checkpoint_is_refused_against_its_record(tmp_path: Path) 
 
     ck = _tiny(tmp_path)
     Artifact.create(name="tiny", stage="teacher", path=ck, config={}, preprocessing=Preprocess().to_dict()).save()
-    evaluate.load_predictor(ck)  # intact: loads
+    predict_mod.load_predictor(ck)  # intact: loads
     raw = bytearray(ck.read_bytes())
     raw[-3] ^= 0x01
     ck.write_bytes(bytes(raw))
-    with pytest.raises(evaluate.EvaluateError, match="does not match its record"):
-        evaluate.load_predictor(ck)
+    with pytest.raises(PredictError, match="does not match its record"):
+        predict_mod.load_predictor(ck)
 
 
 def test_evaluate_reads_the_kaggle_csv_publictest_rows(tmp_path: Path) -> None:
@@ -171,7 +174,7 @@ def test_evaluate_auto_tta_is_the_bundles_own(tmp_path: Path, monkeypatch: pytes
     """A release bundle evaluates under the TTA its manifest declares unless --tta says otherwise."""
     root = write_kaggle_folder(tmp_path / "fer", test_per_class=2)
     ck = _tiny(tmp_path)
-    pred = evaluate.load_predictor(ck)
+    pred = predict_mod.load_predictor(ck)
 
     class FakeBundlePredictor:
         preprocess, labels, output_kind, tta = pred.preprocess, pred.labels, "logits", "flip"

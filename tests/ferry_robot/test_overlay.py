@@ -15,7 +15,7 @@ from ferry_robot import LABELS
 from ferry_robot.overlay import COLORS, Renderer, TkWindow, VideoSink, draw_emoji, write_image
 from ferry_robot.pipeline import Face
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def faces():

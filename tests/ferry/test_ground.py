@@ -18,7 +18,7 @@ from ferry import config as cfgio
 from ferry import hostinfo
 from ferry.ort import session, session_options
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 # ------------------------------------------------------------------------ stage_main
@@ -220,6 +220,22 @@ def layer_violations(root: Path = REPO) -> list[str]:
 
 def test_every_import_in_the_tree_points_down_a_floor():
     assert layer_violations() == []
+
+
+def test_the_tests_mirror_the_packages():
+    """A package's tests are tests/<package>/test_<module>.py; only the cross-cutting ones (the README's commands,
+    every stage CLI's bad input) sit at tests/."""
+    tests = REPO / "tests"
+    misplaced = []
+    for f in sorted(tests.rglob("test_*.py")):
+        rel = f.relative_to(tests)
+        if rel.parts[0] == "fixtures":
+            continue
+        top = len(rel.parts) == 1 and rel.name in ("test_readme.py", "test_cli_bad_input.py")
+        nested = len(rel.parts) == 2 and rel.parts[0] in FLOORS and (REPO / rel.parts[0]).is_dir()
+        if not (top or nested):
+            misplaced.append(str(rel))
+    assert misplaced == []
 
 
 def test_the_layer_check_catches_an_import_up_and_one_across(tmp_path):

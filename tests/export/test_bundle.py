@@ -5,6 +5,7 @@ and json), recomputes the manifest's accuracy from the bundle folder and a FER20
 import json
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -133,18 +134,18 @@ def test_matches_ferry_evaluate(bundles, fer_dir):
 
 
 def test_release_refuses_failing_and_unknown(bundles, profiled, tmp_path):
-    from export.release import ReleaseError, choose
+    from export.release import ReleaseError, choose, read_report
+    from models.measurement import ReleaseCandidate, Verdict
 
-    rep = json.loads(bundles["report"].read_text())
+    rep = read_report(bundles["report"])
     with pytest.raises(ReleaseError, match="matches 0"):
         choose(rep, "nope")
-    for rc in (None, {"name": "forged", "sha256": "0" * 64}):  # release reads the profile's choice, never guesses
+    for rc in (None, ReleaseCandidate("forged", "0" * 64, "forged.onnx")):  # the profile's choice, never a guess
         with pytest.raises(ReleaseError, match="is not one of its passing records"):
-            choose({**rep, "release_candidate": rc})
-    for r in rep["artifacts"]:
-        r["verdict"] = {"verdict": "fail", "summary": "fail: x"}
+            choose(replace(rep, release_candidate=rc))
+    failed = [replace(r, verdict=Verdict(r.name, r.sha256, False)) for r in rep.artifacts]
     with pytest.raises(ReleaseError, match="no artifact passed"):
-        choose(rep)
+        choose(replace(rep, artifacts=failed))
 
 
 def test_release_current_points_at_the_new_bundle_and_keeps_the_old(bundles, tmp_path, capsys):
@@ -173,12 +174,12 @@ def test_release_current_points_at_the_new_bundle_and_keeps_the_old(bundles, tmp
 
 # ------------------------------------------------------------------------ detector, TTA, the load check at bundle time
 def _chosen(bundles, which="fixture_student_int8"):
-    from export.release import choose
+    from export.release import choose, read_report
     from models.artifact import Artifact
 
-    report = json.loads(bundles["report"].read_text())
+    report = read_report(bundles["report"])
     chosen = choose(report, which)
-    return Artifact.load(chosen["path"]), chosen, report
+    return Artifact.load(chosen.path), chosen, report
 
 
 def test_bundle_names_and_carries_its_detector(bundles):
@@ -234,7 +235,7 @@ def test_writer_refuses_a_manifest_the_model_does_not_match(bundles, tmp_path):
     from ferry_robot.bundle import BundleError
 
     art, chosen, report = _chosen(bundles)
-    chosen = dict(chosen, labels=list(chosen["labels"])[:6])
+    chosen = replace(chosen, labels=chosen.labels[:6])
     with pytest.raises(BundleError, match="7 scores per face, the manifest has 6 labels"):
         write_bundle(art, chosen, report, tmp_path / "mismatch")
     assert os.listdir(tmp_path) == []

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from profiles import evaluate
+from models import predict as predict_mod
 from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
 from ferry import stats
 from tests.conftest import write_kaggle_folder
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _tiny(tmp_path: Path) -> Path:
@@ -46,7 +46,7 @@ def test_evaluate_cli_last_line_is_the_json_summary(tmp_path: Path) -> None:
     cm = np.array(r["confusion"])
     assert cm.shape == (7, 7) and cm.sum() == 21 and np.trace(cm) == round(r["accuracy"] * 21)
     # the figures are what the predictor gives, recomputed here independently
-    pred = evaluate.load_predictor(ck)
+    pred = predict_mod.load_predictor(ck)
     from ferry.data import load_folder
 
     d = load_folder(root, subdirs=("test",), progress=False)

@@ -1,4 +1,4 @@
-"""Test peer of the ferry ROS node (run as a separate process by tests/test_robot_ros.py).
+"""Test peer of the ferry ROS node (run as a separate process by tests/ferry_robot/test_ros_node.py).
 
 Publishes an image (rgb8, as the Xtion does) on the camera topic until it has seen, from the node, an annotated
 image on /imagesBack, a results String and (with --want-head) a head command; prints one JSON summary on stdout.

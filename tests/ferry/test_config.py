@@ -32,7 +32,7 @@ def test_overrides_and_shipped_recipes_parse() -> None:
     d = cfgio.apply_overrides({}, ["loop.epochs=5", "name=x", "aug.flip=false"])
     cfg = cfgio.from_dict(TeacherConfig, d)
     assert cfg.loop.epochs == 5 and cfg.name == "x" and cfg.aug.flip is False
-    root = Path(__file__).resolve().parents[1] / "recipes"
+    root = Path(__file__).resolve().parents[2] / "recipes"
     r = load_recipe(root / "default.toml")
     assert isinstance(r, Recipe) and r.distill.student.arch == "fer_vgg"
     from optimize.distill import DistillConfig
@@ -115,7 +115,7 @@ def test_recipe_stage_tables_are_typed() -> None:
     from export.quantize import QuantizeConfig
     from optimize.prune import PruneConfig
 
-    r = load_recipe(Path(__file__).resolve().parents[1] / "recipes" / "default.toml", ["prune.ratio=0.25"])
+    r = load_recipe(Path(__file__).resolve().parents[2] / "recipes" / "default.toml", ["prune.ratio=0.25"])
     assert isinstance(r.prune, PruneConfig) and r.prune.ratio == 0.25 and r.prune.steps == 1
     assert isinstance(r.export, ExportConfig) and r.export.parity_n == 128
     assert isinstance(r.quantize, QuantizeConfig) and r.quantize.fallback_k == 1

@@ -19,7 +19,7 @@ from models.artifact import Artifact
 from optimize import augment, trainer
 from optimize.kd import CacheMismatch, LogitCache, TeacherSignal, kd_loss
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_kd_loss_against_hand_values() -> None:
