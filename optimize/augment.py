@@ -22,6 +22,10 @@ import torch.nn.functional as F
 # columns of a parameter row
 ANGLE, TX, TY, SCALE, FLIP, BRIGHT, CONTRAST, EX, EY, EW, EH, EFILL = range(12)
 N_PARAMS = 12
+# With context_p > 0 a row has CONTEXT_COLS more (after the 12 above, so the rest of the stream is unchanged): the
+# flag, a 3 x 3 grid of the background's smooth light (0..1) and one flat block (x, y, w, h in face sides, grey).
+CTX, CTX_GRID, CTX_BLOCK = N_PARAMS, N_PARAMS + 1, N_PARAMS + 10
+CONTEXT_COLS = 15
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,11 @@ class AugConfig:
     framing_p: float = 0.0
     framing_jitter: float = 0.02
     framing_sha256: str = ""
+    # Frame context (issue 19): with probability context_p, what a view shows outside the face (zoomed out or
+    # shifted, e.g. by the framing above) is a camera-frame-like background — the smooth light, gradient and flat
+    # blocks of ``ferry_robot.compose.background`` at a face's scale, where the runtime's crop of a composed frame
+    # shows them — instead of the face's replicated border pixels.
+    context_p: float = 0.0
 
     def __post_init__(self) -> None:
         errs = []
@@ -66,6 +75,8 @@ class AugConfig:
             errs.append(f"framing_p must be in [0, 1], got {self.framing_p}")
         if not (math.isfinite(self.framing_jitter) and 0 <= self.framing_jitter <= 0.2):
             errs.append(f"framing_jitter must be in [0, 0.2], got {self.framing_jitter}")
+        if not (math.isfinite(self.context_p) and 0 <= self.context_p <= 1):
+            errs.append(f"context_p must be in [0, 1], got {self.context_p}")
         if self.framing_p > 0 and not self.framing:
             errs.append("framing_p > 0 needs framing = a JSON from benchmarks/bench_framing.py")
         if errs:
@@ -81,8 +92,9 @@ class AugConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        if not self.crop:  # likewise for crop training
-            d.pop("crop")
+        for k in ("crop", "context_p"):  # likewise for crop training and frame context
+            if not d[k]:
+                d.pop(k)
         if not self.framing:  # records and cache keys from before the framing fields stay as they were
             for k in ("framing", "framing_p", "framing_jitter", "framing_sha256"):
                 d.pop(k)
@@ -162,7 +174,31 @@ def sample_params(n: int, cfg: AugConfig, gen: torch.Generator) -> torch.Tensor:
         pick = pick + (torch.rand(n, 3, generator=gen) * 2 - 1) * cfg.framing_jitter
         for j, col in enumerate((SCALE, TX, TY)):
             p[:, col] = torch.where(use, pick[:, j], p[:, col])
+    if cfg.context_p > 0:  # drawn last, as the framing is
+        ctx = torch.rand(n, CONTEXT_COLS, generator=gen)
+        ctx[:, 0] = (ctx[:, 0] < cfg.context_p).float()
+        side = 0.5 + ctx[:, 12:14]  # the block: 0.5 to 1.5 face sides, its corner anywhere around the face
+        ctx[:, 10:12] = ctx[:, 10:12] * 3 - 1.5 - side / 2
+        ctx[:, 12:14] = side
+        ctx[:, 14] = 30 + ctx[:, 14] * 190
+        p = torch.cat([p, ctx], 1)
     return p
+
+
+def context(params: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(N, 1, h, w) frame-like backgrounds in [0, 255] from the context columns of ``params``, in the sampling grid's
+    coordinates (the face spans [-1, 1]; the background reaches 2 face sides around it): smooth light over 3 x 3
+    points (``ferry_robot.compose.background``'s 6 x 8 over a 640 x 480 frame whose faces are 100-150 px) and one
+    flat block."""
+    n = params.shape[0]
+    grid = params[:, CTX_GRID:CTX_GRID + 9].reshape(n, 1, 3, 3) * 120 + 60
+    bg = F.interpolate(grid, size=(3 * h, 3 * w), mode="bicubic", align_corners=False)  # 3 face sides across
+    ys = torch.linspace(-1.5, 1.5, 3 * h, dtype=bg.dtype)
+    xs = torch.linspace(-1.5, 1.5, 3 * w, dtype=bg.dtype)
+    bx, by, bw, bh, grey = (params[:, CTX_BLOCK + i].view(n, 1) for i in range(5))
+    inside = (((ys.view(1, -1) >= by) & (ys.view(1, -1) < by + bh)).unsqueeze(2)
+              & ((xs.view(1, -1) >= bx) & (xs.view(1, -1) < bx + bw)).unsqueeze(1)).unsqueeze(1)
+    return torch.where(inside, grey.view(n, 1, 1, 1), bg).clamp_(0, 255)
 
 
 def apply(images: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
@@ -180,7 +216,15 @@ def apply(images: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
         theta = torch.stack([torch.stack([cos * flip, -sin, -2 * p[:, TX]], 1),
                              torch.stack([sin * flip, cos, -2 * p[:, TY]], 1)], 1)
         grid = F.affine_grid(theta, (n, 1, h, w), align_corners=False)
-        x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        face = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        if p.shape[1] > N_PARAMS and torch.any(p[:, CTX] > 0):  # frame context outside the face
+            on = p[:, CTX].view(n, 1, 1, 1) > 0
+            covered = F.grid_sample(torch.ones_like(x), grid, mode="bilinear", padding_mode="zeros",
+                                    align_corners=False)
+            bg = F.grid_sample(context(p, h, w), grid / 1.5, mode="bilinear", padding_mode="border",
+                               align_corners=False)
+            face = torch.where(on, face * covered + bg * (1 - covered), face)
+        x = face
     mean = x.mean(dim=(1, 2, 3), keepdim=True)
     x = (x - mean) * p[:, CONTRAST].view(n, 1, 1, 1) + mean + p[:, BRIGHT].view(n, 1, 1, 1)
     if torch.any(p[:, EW] > 0):

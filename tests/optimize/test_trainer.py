@@ -313,6 +313,35 @@ def test_framing_file_is_pinned_and_checked(tmp_path: Path) -> None:
         augment.AugConfig(framing=str(f), framing_p=1.5)
 
 
+def test_frame_context_fills_only_what_lies_outside_the_face() -> None:
+    """context_p = 1: a zoomed-out view keeps the face where the face is and shows a frame-like background (not the
+    face's replicated border) around it; the first 12 columns are the same stream; each row depends on its own
+    columns only (a face looks the same in any batch, as the KD cache needs); context_p = 0 changes nothing."""
+    base = augment.AugConfig(rotation=0.0, shift=0.0, zoom=0.0, flip=False, brightness=0.0, contrast=0.0,
+                             erase_p=0.0)
+    ctx = replace(base, context_p=1.0)
+    a = augment.sample_params(64, base, augment.epoch_generator(0, 0))
+    b = augment.sample_params(64, ctx, augment.epoch_generator(0, 0))
+    assert a.shape == (64, augment.N_PARAMS) and b.shape == (64, augment.N_PARAMS + augment.CONTEXT_COLS)
+    assert torch.equal(b[:, :augment.N_PARAMS], a) and bool((b[:, augment.CTX] == 1).all())
+    assert "context_p" not in base.to_dict() and ctx.to_dict()["context_p"] == 1.0
+    for p in (a, b):
+        p[:, augment.SCALE] = 0.5  # zoom out: the face fills the middle half of the view
+    imgs = torch.from_numpy(_data(64)[0])
+    plain, framed = augment.apply(imgs, a), augment.apply(imgs, b)
+    mid, edge = (slice(None), 0, slice(14, 34), slice(14, 34)), (slice(None), 0, slice(0, 8), slice(None))
+    torch.testing.assert_close(framed[mid], plain[mid])  # the face itself is untouched
+    assert float((framed[edge] - plain[edge]).abs().mean()) > 10  # replicated border pixels replaced
+    rows = framed[:, 0, 0:8, :].reshape(64, -1)
+    assert float(rows.std(1).mean()) < 40 and float(rows.mean(1).std()) > 10  # smooth within a view, varied across
+    one = augment.apply(imgs[5:6], b[5:6])
+    torch.testing.assert_close(one[0], framed[5])
+    half = augment.sample_params(4000, replace(ctx, context_p=0.5), augment.epoch_generator(0, 0))
+    assert 0.45 < float(half[:, augment.CTX].mean()) < 0.55
+    with pytest.raises(ValueError, match="context_p must be in"):
+        replace(base, context_p=1.5)
+
+
 def test_resume_ignores_execution_only_settings(tmp_path: Path) -> None:
     """A run started with bf16 on an AMX host resumes in fp32 with other threads elsewhere (same recipe)."""
     x, y = _data()
