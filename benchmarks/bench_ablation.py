@@ -5,7 +5,9 @@
 
 A session that must stop mid-trial keeps the state in git: ``--save-state`` copies each trial's ``work/`` folder
 (resume state, best checkpoint; each file < 25 MB) to ``models/reference/ablation/<trial>/work/``, and the next run
-copies it back into an out folder that has none, so a clean clone continues where the last session stopped.
+copies it back into an out folder that has none, so a clean clone continues where the last session stopped. A
+finished trial keeps only its checkpoint and record (``models/reference/ablation/<trial>/``): it is scored from there
+and never trained again.
 
 Every trial is ``python -m optimize.teacher --config recipes/teacher_ablation_w32.toml --set ...`` into its own folder,
 so it checkpoints every epoch and a rerun of this command continues each unfinished trial where it stopped (across
@@ -40,13 +42,26 @@ TRIALS: dict[str, tuple[str, list[str]]] = {
             ["loop.optimizer=\"sgd\"", "loop.lr=0.01", "loop.weight_decay=5e-4"]),
 }
 RECIPE = REPO / "recipes" / "teacher_ablation_w32.toml"
-COMMITTED = REPO / "models" / "reference" / "ablation"  # trials' state between sessions (resume + best)
+COMMITTED = REPO / "models" / "reference" / "ablation"  # between sessions: resume + best, or the finished checkpoint
 STATE_FILES = ("resume.safetensors", "best.safetensors")
 TTAS = ("none", "flip", "tencrop")
 
 
 def _state_files(work: Path) -> list[Path]:
     return [work / f for f in STATE_FILES if (work / f).is_file()] + sorted(work.glob("resume.e*.part*.safetensors"))
+
+
+def checkpoint_of(name: str, root: Path) -> Path:
+    return root / name / f"fer_vgg_w32.ablation.{name}.safetensors"
+
+
+def finished(name: str, out_root: Path) -> Path | None:
+    """A finished trial's checkpoint (and record beside it): the one trained here, else the committed one."""
+    for root in (out_root, COMMITTED):
+        ckpt = checkpoint_of(name, root)
+        if ckpt.is_file() and (ckpt.parent / (ckpt.name + ".artifact.json")).is_file():
+            return ckpt
+    return None
 
 
 def restore_state(name: str, out_root: Path) -> None:
@@ -61,7 +76,18 @@ def restore_state(name: str, out_root: Path) -> None:
 
 
 def save_state(name: str, out_root: Path) -> None:
-    """Copy a trial's current state to the committed folder (then ``git add models/reference/ablation``)."""
+    """Copy a trial's current state to the committed folder (then ``git add models/reference/ablation``): a finished
+    trial's checkpoint and record (its resume state is no longer needed), else the resume state and best so far."""
+    done = checkpoint_of(name, out_root)
+    if done.is_file():
+        keep = COMMITTED / name
+        if keep.exists():
+            shutil.rmtree(keep)
+        keep.mkdir(parents=True)
+        for f in (done, done.parent / (done.name + ".artifact.json")):
+            shutil.copy2(f, keep / f.name)
+        print(f"trial {name}: finished; checkpoint saved to {keep}")
+        return
     src, dst = out_root / name / "work", COMMITTED / name / "work"
     files = _state_files(src)
     if not files:
@@ -102,6 +128,10 @@ def _records(name: str, work: Path) -> None:
 
 
 def run_trial(name: str, out_root: Path, extra: list[str]) -> int:
+    done = finished(name, out_root)
+    if done is not None:
+        print(f"trial {name}: finished ({done}), not trained again", flush=True)
+        return 0
     restore_state(name, out_root)
     cmd = [sys.executable, "-m", "optimize.teacher", "--config", str(RECIPE), "--out", str(out_root / name),
            "--set", f"name=\"fer_vgg_w32.ablation.{name}\""]
@@ -137,10 +167,10 @@ def score(out_root: Path, names: list[str]) -> dict:
     data = None
     preds: dict[tuple[str, str], np.ndarray] = {}
     for name in names:
-        ckpt = out_root / name / f"fer_vgg_w32.ablation.{name}.safetensors"
+        ckpt = finished(name, out_root)
         row = {"what": TRIALS[name][0], "overrides": TRIALS[name][1], **progress(out_root, name)}
         rows[name] = row
-        if not ckpt.exists():
+        if ckpt is None:
             row["finished"] = False
             continue
         art = json.loads((ckpt.parent / (ckpt.name + ".artifact.json")).read_text())

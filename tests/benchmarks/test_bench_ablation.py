@@ -1,0 +1,42 @@
+"""The ablation runner's bookkeeping across sessions: a finished trial is committed as its checkpoint and record,
+scored from there and never trained again."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from benchmarks import bench_ablation as ab
+
+
+def _finish(root: Path, name: str) -> Path:
+    ckpt = ab.checkpoint_of(name, root)
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"weights")
+    (ckpt.parent / (ckpt.name + ".artifact.json")).write_text("{}")
+    (ckpt.parent / "work").mkdir()
+    (ckpt.parent / "work" / "resume.safetensors").write_bytes(b"resume")
+    return ckpt
+
+
+def test_a_finished_trial_is_committed_once_and_not_trained_again(tmp_path, monkeypatch):
+    committed, here, clone = tmp_path / "committed", tmp_path / "here", tmp_path / "clone"
+    monkeypatch.setattr(ab, "COMMITTED", committed)
+    (committed / "base" / "work").mkdir(parents=True)  # the unfinished state an earlier session committed
+    (committed / "base" / "work" / "resume.safetensors").write_bytes(b"old")
+    ckpt = _finish(here, "base")
+    assert ab.finished("base", here) == ckpt
+    ab.save_state("base", here)
+    kept = sorted(p.relative_to(committed).as_posix() for p in committed.rglob("*") if p.is_file())
+    assert kept == [f"base/{ckpt.name}", f"base/{ckpt.name}.artifact.json"]  # the resume state is not needed now
+    assert ab.finished("base", clone) == committed / "base" / ckpt.name  # a clean clone scores the committed one
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished trial was trained again")
+
+    monkeypatch.setattr(ab.subprocess, "call", no_training)
+    assert ab.run_trial("base", clone, []) == 0
+    assert ab.finished("crop", clone) is None  # a trial without a checkpoint is not finished
+    with pytest.raises(AssertionError, match="trained again"):
+        ab.run_trial("crop", clone, [])  # ... and trains
