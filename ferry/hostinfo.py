@@ -37,6 +37,12 @@ def isa(flags: Iterable[str] | None = None) -> list[str]:
     return [f for f in ISA_FLAGS if f in have]
 
 
+def bf16_pays(flags: Iterable[str] | None = None) -> bool:
+    """Whether torch's bf16 autocast beats fp32 on this CPU: only with AMX-BF16 tiles (BENCHMARKS.md, "Training
+    throughput": 2.4-2.7x faster there; slower on AVX2 and on AVX-512-BF16 without AMX)."""
+    return "amx_bf16" in isa(flags)
+
+
 def hardware() -> dict[str, Any]:
     """The record's ``hardware``: CPU model, ISA flags, logical cores, torch's intra-op threads (None without
     torch) and the machine type."""

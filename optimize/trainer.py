@@ -28,6 +28,7 @@ from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
+from ferry.hostinfo import bf16_pays, isa
 from ferry.io import atomic_path, folder_lock
 from ferry_robot.preprocess import Preprocess
 from models.predict import TorchPredictor, predict
@@ -425,6 +426,10 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     model = model.to(device=device, memory_format=torch.channels_last)
     if device.type != "cpu":
         log.info("%s: training on %s (%s)", desc, device, torch.cuda.get_device_name(device))
+    elif cfg.bf16 and rank == 0 and not bf16_pays():
+        log.warning("%s: loop.bf16 = true on a CPU without AMX-BF16 (ISA: %s): bf16 autocast is slower than fp32 "
+                    "here; it is a per-host switch outside the resume fingerprint, so set loop.bf16 = false "
+                    "(nox -s distill -- --set distill.loop.bf16=false) and resume", desc, " ".join(isa()) or "unknown")
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]

@@ -123,6 +123,11 @@ def test_the_stage_clis_refuse_bad_input_with_exit_2(tmp_path, caplog, module, a
 
 
 # ------------------------------------------------------------------------ hostinfo
+def test_bf16_pays_only_with_amx_tiles():
+    assert hostinfo.bf16_pays(["avx2", "fma", "amx_bf16"])
+    assert not hostinfo.bf16_pays(["avx2", "fma"]) and not hostinfo.bf16_pays(["avx512f", "avx512_bf16"])
+
+
 def test_isa_is_one_ordered_list():
     assert hostinfo.isa(["amx_int8", "foo", "avx2", "sse4_2", "avx512_vnni"]) == ["sse4_2", "avx2", "avx512_vnni",
                                                                                     "amx_int8"]

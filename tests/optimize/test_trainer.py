@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -342,20 +343,28 @@ def test_frame_context_fills_only_what_lies_outside_the_face() -> None:
         replace(base, context_p=1.5)
 
 
-def test_resume_ignores_execution_only_settings(tmp_path: Path) -> None:
-    """A run started with bf16 on an AMX host resumes in fp32 with other threads elsewhere (same recipe)."""
+def test_resume_ignores_execution_only_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                 caplog: pytest.LogCaptureFixture) -> None:
+    """A run started with bf16 on an AMX host resumes in fp32 with other threads elsewhere (same recipe); bf16 on a
+    CPU without AMX-BF16 says it is the slow choice there and how to switch it off."""
     x, y = _data()
     base = dict(epochs=2, batch_size=32, lr=3e-3, seed=0, patience=100)
     fp = {"config": {"loop": {**base, "bf16": True, "threads": 2}}}
     torch.manual_seed(0)
-    trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
-                trainer.LoopConfig(**base, bf16=True, threads=1), augment.AugConfig(), tmp_path,
-                fingerprint=fp, max_epochs_this_run=1)
+    monkeypatch.setattr(trainer, "bf16_pays", lambda: False)
+    with caplog.at_level(logging.WARNING, logger=trainer.log.name):
+        trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
+                    trainer.LoopConfig(**base, bf16=True, threads=1), augment.AugConfig(), tmp_path,
+                    fingerprint=fp, max_epochs_this_run=1)
+    assert [r for r in caplog.records if "without AMX-BF16" in r.getMessage() and "loop.bf16=false" in r.getMessage()]
+    caplog.clear()
     fp2 = {"config": {"loop": {**base, "bf16": False, "threads": 1}}}
-    st = trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
-                     trainer.LoopConfig(**base, bf16=False, threads=1), augment.AugConfig(), tmp_path,
-                     fingerprint=fp2)
+    with caplog.at_level(logging.WARNING, logger=trainer.log.name):
+        st = trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
+                         trainer.LoopConfig(**base, bf16=False, threads=1), augment.AugConfig(), tmp_path,
+                         fingerprint=fp2)
     assert st.epoch == 2 and len(st.history) == 2
+    assert not [r for r in caplog.records if "AMX-BF16" in r.getMessage()]
     fp3 = {"config": {"loop": {**base, "lr": 1e-3, "bf16": False, "threads": 1}}}  # a real change is refused
     with pytest.raises(trainer.ResumeError, match="belongs to another run"):
         trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
