@@ -429,7 +429,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     elif cfg.bf16 and rank == 0 and not bf16_pays():
         log.warning("%s: loop.bf16 = true on a CPU without AMX-BF16 (ISA: %s): bf16 autocast is slower than fp32 "
                     "here; it is a per-host switch outside the resume fingerprint, so set loop.bf16 = false "
-                    "(nox -s distill -- --set distill.loop.bf16=false) and resume", desc, " ".join(isa()) or "unknown")
+                    "(e.g. nox -s distill -- --set distill.loop.bf16=false) and resume", desc, " ".join(isa()) or "unknown")
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
