@@ -104,27 +104,10 @@ def save_state(name: str, out_root: Path) -> None:
 
 
 def _records(name: str, work: Path) -> None:
-    """An Artifact record beside each committed state file: the trial's config and data hash (from the resume
-    state's fingerprint), how far it got, its validation curve, the host — what the file is, and that it is an
-    unfinished trial, not a result."""
-    from ferry.hostinfo import hardware
-    from models import checkpoint
-    from models.artifact import Artifact
-    from optimize.trainer import read_resume_meta
+    """An Artifact record beside each committed state file of an unfinished trial (``trainer.record_state``)."""
+    from optimize.trainer import record_state
 
-    meta = read_resume_meta(work / "resume.safetensors")
-    st, fp = meta["state"], meta["extra"].get("fingerprint", {})
-    pre = checkpoint.read_card(work / "best.safetensors")["preprocessing"]
-    progress = {"unfinished": True, "trial": name, "epochs_run": st["epoch"], "best_epoch": st["best_epoch"],
-                "val_acc": st["best_acc"], "history": st["history"], "data_hash": fp.get("data"),
-                "train_wall_s": sum(h["epoch_s"] for h in st["history"]), "hardware": hardware()}
-    for f, role in (("best.safetensors", "the best checkpoint so far (by validation)"),
-                    ("resume.safetensors", "the resume state (model, optimizer, RNG, history) of the last epoch")):
-        Artifact.create(name=f"fer_vgg_w32.ablation.{name}", stage="teacher", path=work / f,
-                        config=fp.get("config", {}), preprocessing=pre, metrics={**progress, "role": role}).save()
-    for part in sorted(work.glob("resume.e*.part*.safetensors")):
-        Artifact.create(name=f"fer_vgg_w32.ablation.{name}", stage="teacher", path=part, config=fp.get("config", {}),
-                        preprocessing=pre, metrics={**progress, "role": "a part of the resume state"}).save()
+    record_state(work, f"fer_vgg_w32.ablation.{name}", "teacher", trial=name)
 
 
 def run_trial(name: str, out_root: Path, extra: list[str]) -> int:

@@ -352,6 +352,27 @@ def read_resume_meta(path: Path) -> dict[str, Any]:
     return meta
 
 
+def record_state(work: Path, name: str, stage: str, **about: Any) -> list[Path]:
+    """Write an Artifact record beside each file of an unfinished run's state in ``work`` (best so far, resume state,
+    its parts) so a committed state says what it is: the run's config and data hash (from the resume fingerprint),
+    how far it got, its validation curve, the host, and that it is unfinished, not a result."""
+    from ferry.hostinfo import hardware
+    from models import checkpoint
+    from models.artifact import Artifact
+
+    meta = read_resume_meta(work / "resume.safetensors")
+    st, fp = meta["state"], meta["extra"].get("fingerprint", {})
+    pre = checkpoint.read_card(work / "best.safetensors")["preprocessing"]
+    progress = {"unfinished": True, **about, "epochs_run": st["epoch"], "best_epoch": st["best_epoch"],
+                "val_acc": st["best_acc"], "history": st["history"], "data_hash": fp.get("data"),
+                "train_wall_s": sum(h["epoch_s"] for h in st["history"]), "hardware": hardware()}
+    roles = [(work / "best.safetensors", "the best checkpoint so far (by validation)"),
+             (work / "resume.safetensors", "the resume state (model, optimizer, RNG, history) of the last epoch")]
+    roles += [(part, "a part of the resume state") for part in sorted(work.glob("resume.e*.part*.safetensors"))]
+    return [Artifact.create(name=name, stage=stage, path=f, config=fp.get("config", {}), preprocessing=pre,
+                            metrics={**progress, "role": role}).save() for f, role in roles]
+
+
 def load_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer,
                 meta: dict[str, Any] | None = None) -> tuple[TrainState, dict[str, Any]]:
     path = Path(path)

@@ -510,3 +510,27 @@ def test_crop_training_takes_random_crops_inside_the_face() -> None:
     assert "crop" not in augment.AugConfig().to_dict() and augment.AugConfig(crop=0.85).to_dict()["crop"] == 0.85
     with pytest.raises(ValueError, match="crop"):
         augment.AugConfig(crop=1.0)
+
+
+def test_an_unfinished_state_is_recorded_beside_its_files(tmp_path: Path) -> None:
+    """A committed resume state carries records naming it unfinished, its config, progress and host."""
+    from models.artifact import Artifact
+
+    x, y = _data()
+    base = dict(epochs=3, batch_size=32, lr=3e-3, seed=0, patience=100, threads=1)
+    fp = {"config": {"loop": base}, "data": "abc"}
+    from models import checkpoint
+
+    card = {"arch": "fer_vgg", "model_kwargs": {"widths": [4, 8], "depth": 1}, "num_classes": 7, "in_chans": 1,
+            "preprocessing": Preprocess().to_dict()}
+    trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
+                trainer.LoopConfig(**base), augment.AugConfig(), tmp_path, fingerprint=fp, max_epochs_this_run=1,
+                on_best=lambda m, st: checkpoint.save_model(tmp_path / "best.safetensors", m, card))
+    paths = trainer.record_state(tmp_path, "tiny.run", "student", recipe="r.toml")
+    assert sorted(p.name for p in paths) == ["best.safetensors.artifact.json", "resume.safetensors.artifact.json"]
+    for p in paths:
+        art = Artifact.load(p)  # verifies the file's sha256
+        m = art.metrics
+        assert art.name == "tiny.run" and art.stage == "student" and art.config == {"loop": {k: v for k, v in base.items() if k != "threads"}}  # execution keys dropped
+        assert m["unfinished"] is True and m["recipe"] == "r.toml" and m["epochs_run"] == 1 and len(m["history"]) == 1
+        assert m["data_hash"] == "abc" and m["hardware"]["cpu"]
