@@ -21,6 +21,10 @@ and detection width: recall and false positives against the pasted boxes (IoU >=
 Crop policy (``--crop-policy``, needs a trained model): faces are pasted 4 per frame, found by ``--crop-detector``
 (default haar) and matched to their true boxes by IoU; for the faces found, accuracy on the original 48x48 crops is
 compared (paired) with accuracy on the crops the runtime takes from the detector's box under each margin / shift.
+The policy is chosen on the same experiment over ``--select-split`` faces (default ``val``: the validation slice of
+Training that every stage holds out; ``train``: any Training faces, the rule before 2026-12-18) and reported on the
+test faces. ``--json-out`` keeps the whole report; ``--against`` pairs this bundle's crops face by face with an
+earlier report's bundle (McNemar, 98 % CI), on the test and on the selection faces.
 
 Alignment (``--alignment``, needs a trained model): faces pasted upright and rotated by a random +-15..30 degrees,
 found by YuNet; for the faces found, accuracy with alignment off vs on (paired bootstrap CI of the difference), and
@@ -336,9 +340,29 @@ def alignment(bundle: Any, root: str, per_class: int, threads: int, width: Optio
 
 
 # ---------------------------------------------------------------------- crop policy
+def selection_faces(root: str, split: str, per_class: Optional[int], seed: int) -> List[Any]:
+    """Faces as (48x48 uint8, label, key). ``test`` / ``train``: the image folder's ``test/`` or ``train/`` (every
+    Training face, most of them trained on); ``val``: the validation slice of Training that every stage holds out
+    (``ferry.splits`` with the default ``DataConfig``: 10 %, stratified, seed 0, leaked and blank faces dropped), so
+    an accuracy there is one no model was trained or selected on with a crop policy."""
+    if split != "val":
+        return load_faces(root, split, per_class=per_class, seed=seed)
+    from ferry.splits import DataConfig, prepare_source
+
+    p = prepare_source(DataConfig(source=root))
+    rng = np.random.RandomState(seed)
+    out = []  # type: List[Any]
+    for c in range(len(LABELS)):
+        idx = np.flatnonzero(p.val_y == c)
+        if per_class is not None and len(idx) > per_class:
+            idx = np.sort(rng.choice(idx, per_class, replace=False))
+        out += [(p.val_x[i], c, "val/{}/{}".format(LABELS[c], int(i))) for i in idx]
+    return out
+
+
 def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropPolicy], threads: int,
                 detector: str = "haar", split: str = "test") -> Dict[str, Any]:
-    faces = load_faces(root, split, per_class=per_class, seed=3)
+    faces = selection_faces(root, split, per_class, seed=3)
     pipe = Pipeline.from_bundle(bundle, threads=threads, smooth=False)
     det = make_detector(DetectConfig(detector=detector))
     rng = np.random.RandomState(11)
@@ -383,6 +407,57 @@ def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropP
         print("crop policy margin {:+.2f} shift {:+.2f}: acc {:.3f} (original crops {:.3f}, n={})".format(
             pol.margin, pol.shift_y, ok.mean(), ref.mean(), len(ok)), file=sys.stderr)
     return res
+
+
+def _chosen(cp: Dict[str, Any]) -> Dict[str, Any]:
+    """The policy a crop-policy run's selection split picks (ties go to the smaller change)."""
+    key = lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"]))  # noqa: E731
+    sel = cp.get("select") or cp
+    best = max(sel["policies"], key=key)
+    return next(p for p in cp["policies"] if (p["margin"], p["shift_y"]) == (best["margin"], best["shift_y"]))
+
+
+def _bits(s: str) -> np.ndarray:
+    return np.array([c == "1" for c in s], bool)
+
+
+def pair_runs(new: Dict[str, Any], old: Dict[str, Any]) -> Dict[str, Any]:
+    """Two bundles' crop-policy results on one split, paired face by face (McNemar, 98 % CI of new - old): the
+    original crops, every policy, and each bundle at the policy its own selection split chose. Detection does not
+    depend on the classifier, so equal arguments find the same faces; anything else is refused."""
+    if new["found_faces"] != old["found_faces"] or new.get("split") != old.get("split"):
+        raise ValueError("the two crop-policy runs are not on the same faces (split {} vs {}, {} vs {} found): rerun "
+                         "both with the same --per-class, --crop-detector and --select-split".format(
+                             new.get("split"), old.get("split"), len(new["found_faces"]), len(old["found_faces"])))
+
+    def one(a: np.ndarray, b: np.ndarray, **about: Any) -> Dict[str, Any]:
+        t = paired_test(a, b)
+        return dict(about, acc_new=float(b.mean()), acc_old=float(a.mean()), delta=t.diff,
+                    delta_ci98=list(t.diff_ci98), mcnemar_p=t.p_value)
+
+    rows = [one(_bits(old["correct_original"]), _bits(new["correct_original"]), crop="original")]
+    olds = {(q["margin"], q["shift_y"]): q for q in old["policies"]}
+    for p in new["policies"]:
+        q = olds.get((p["margin"], p["shift_y"]))
+        if q is not None:
+            rows.append(one(_bits(q["correct"]), _bits(p["correct"]), crop="policy", margin=p["margin"],
+                            shift_y=p["shift_y"]))
+    cn, co = _chosen(new), _chosen(old)
+    chosen = one(_bits(co["correct"]), _bits(cn["correct"]), crop="chosen", margin=cn["margin"],
+                 shift_y=cn["shift_y"], margin_old=co["margin"], shift_y_old=co["shift_y"])
+    return {"split": new.get("split"), "n": len(new["found_faces"]), "rows": rows, "chosen": chosen}
+
+
+def against(report: Dict[str, Any], old_report: Dict[str, Any]) -> Dict[str, Any]:
+    """``report``'s crop-policy run paired with an earlier run's (``--against``), on the test faces and on the
+    selection faces."""
+    cp, op = report["crop_policy"], old_report.get("crop_policy")
+    if not op:
+        raise ValueError("--against: the report holds no crop-policy run (write one with --crop-policy --json-out)")
+    out = {"model": old_report.get("crop_model_name", "?"), "test": pair_runs(cp, op)}
+    if cp.get("select") and op.get("select"):
+        out["select"] = pair_runs(cp["select"], op["select"])
+    return out
 
 
 # ---------------------------------------------------------------------- report
@@ -523,15 +598,16 @@ def _crop_section(r: Dict[str, Any]) -> List[str]:
     sel = cp.get("select")
     key = lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"]))  # noqa: E731 (ties: smaller change)
     chosen = max(sel["policies"], key=key) if sel else None
+    where = SELECT_WHERE.get(sel.get("split", "train") if sel else "train")
     if sel:
         C.append("")
-        C.append("The policy is **chosen on Training faces** ({} pasted, {} found by {}; the classifier has seen "
-                 "these images, so their absolute accuracy is optimistic — only the differences between policies "
-                 "matter) and reported on the test faces; PublicTest never picks the default.".format(
-                     sel["n_pasted"], sel["n_found"], sel["detector"]))
+        C.append("The policy is **chosen on {}** ({} pasted, {} found by {}; {}) and reported on the test faces; "
+                 "PublicTest never picks the default. Selection-split accuracy on the original crops {:.1%}."
+                 .format(where[0], sel["n_pasted"], sel["n_found"], sel["detector"], where[1],
+                         sel["acc_original_found"]))
     C.append("")
     head = "| margin per side | shift down | test accuracy (95 % CI) | Δ vs original crops (paired 95 % CI) |"
-    C.append(head + (" Training faces: Δ vs original crops (selection) |" if sel else ""))
+    C.append(head + (" {}: Δ vs original crops (selection) |".format(where[2]) if sel else ""))
     C.append("|---|---|---|---|" + ("---|" if sel else ""))
     for i, p in enumerate(cp["policies"]):
         row = "| {:+.2f} | {:+.2f} | {:.1%} ({:.1%}–{:.1%}) | {:+.1%} ({:+.1%} … {:+.1%}) |".format(
@@ -547,14 +623,53 @@ def _crop_section(r: Dict[str, Any]) -> List[str]:
     if sel:
         on_test = next(p for p in cp["policies"] if (p["margin"], p["shift_y"]) == (chosen["margin"],
                                                                                    chosen["shift_y"]))
-        C.append("Chosen on Training faces (ties go to the smaller change): margin {:+.2f}, shift {:+.2f}; on the "
+        C.append("Chosen on {} (ties go to the smaller change): margin {:+.2f}, shift {:+.2f}; on the "
                  "test faces it gives {:.1%} against {:.1%} on the original crops.".format(
-                     chosen["margin"], chosen["shift_y"], on_test["acc"], cp["acc_original_found"]))
+                     where[0], chosen["margin"], chosen["shift_y"], on_test["acc"], cp["acc_original_found"]))
     else:
         best = max(cp["policies"], key=key)
         C.append("Best on these faces (ties go to the smaller change): margin {:+.2f}, shift {:+.2f} ({:.1%} vs "
                  "{:.1%} on the original crops).".format(best["margin"], best["shift_y"], best["acc"],
                                                         cp["acc_original_found"]))
+    if cp.get("against"):
+        C += [""] + _against_section(cp["against"], r["crop_model_name"])
+    return C
+
+
+SELECT_WHERE = {  # --select-split: (where, what the accuracy there means, column head)
+    "val": ("the validation slice of Training", "faces no stage trained on; the students' best epoch was chosen "
+            "on their FER2013 crops, never on these composed frames", "validation faces"),
+    "train": ("Training faces", "the classifier has seen these images, so their absolute accuracy is optimistic "
+              "— only the differences between policies matter", "Training faces"),
+}
+
+
+def _against_section(a: Dict[str, Any], name: str) -> List[str]:
+    C = ["### Against `{}` on the same found faces".format(a["model"]), "",
+         "New = `{}`. Paired face by face (exact McNemar p; 98 % CI of new − old). \"chosen\": each bundle at the "
+         "policy its own selection picked.".format(name), ""]
+    parts = [("test faces", a["test"])] + ([("selection faces", a["select"])] if a.get("select") else [])
+    C.append("| crop | " + " | ".join("{} (n={}): new / old, Δ [98 % CI], p".format(k, v["n"]) for k, v in parts)
+             + " |")
+    C.append("|---|" + "---|" * len(parts))
+
+    def cell(x: Dict[str, Any]) -> str:
+        return "{:.1%} / {:.1%}, {:+.1f} pt [{:+.1f}, {:+.1f}], {:.2g}".format(
+            x["acc_new"], x["acc_old"], 100 * x["delta"], 100 * x["delta_ci98"][0], 100 * x["delta_ci98"][1],
+            x["mcnemar_p"])
+
+    def label(x: Dict[str, Any]) -> str:
+        if x["crop"] == "original":
+            return "original 48×48 crops"
+        if x["crop"] == "chosen":
+            return "**chosen** (new {:+.2f}/{:+.2f}, old {:+.2f}/{:+.2f})".format(
+                x["margin"], x["shift_y"], x["margin_old"], x["shift_y_old"])
+        return "margin {:+.2f}, shift {:+.2f}".format(x["margin"], x["shift_y"])
+
+    rows = [[x for x in v["rows"]] + [v["chosen"]] for _, v in parts]
+    for i, x in enumerate(rows[0]):
+        cells = [cell(r[i]) for r in rows if i < len(r)]
+        C.append("| {} | {} |".format(label(x), " | ".join(cells)))
     return C
 
 
@@ -634,12 +749,30 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--skip-latency", action="store_true", help="keep the latency section of an existing report")
     p.add_argument("--per-class", type=int, default=150, help="FER2013 test faces per class for --crop-policy and "
                    "--alignment")
+    p.add_argument("--select-split", default="val", choices=["val", "train"],
+                   help="faces the crop policy is chosen on: the validation slice of Training that every stage holds "
+                   "out (default), or any Training faces (seen in training; the rule before 2026-12-18)")
+    p.add_argument("--json-out", help="also write the report as JSON (what --against reads)")
+    p.add_argument("--against", metavar="JSON", help="an earlier --crop-policy --json-out report of another bundle: "
+                   "pair this run's crops with it face by face (same --per-class, --crop-detector, --select-split)")
     p.add_argument("--margins", type=float, nargs="+", default=[-0.1, -0.05, 0.0, 0.05, 0.1, 0.2])
     p.add_argument("--shifts", type=float, nargs="+", default=[0.0, 0.05])
     p.add_argument("--screenshot", metavar="PNG", help="also render an overlay of a composed frame to PNG")
     p.add_argument("--out", default=os.path.join(REPO, "docs", "bench", "robot.md"))
     p.add_argument("--load-note", default="", help="what else ran on the machine (goes into the report)")
     args = p.parse_args(argv)
+    old_report = None  # type: Optional[Dict[str, Any]]
+    if args.against:  # read before anything is measured: a bad file fails in a second, not after the run
+        if not args.crop_policy:
+            p.error("--against pairs crop-policy runs: add --crop-policy")
+        try:
+            with open(args.against) as f:
+                old_report = json.load(f)
+        except (OSError, ValueError) as e:
+            p.error("--against {}: {} (write one with --crop-policy --json-out)".format(args.against, e))
+        if not (old_report or {}).get("crop_policy"):
+            p.error("--against {}: no crop-policy run in it (write one with --crop-policy --json-out)".format(
+                args.against))
     root = fer_dir()
     if root is None:
         print("error: set FER2013_DIR to the FER2013 folder (frames are composed from its test faces)",
@@ -690,10 +823,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.crop_policy and not crop_timing_only:
         pols = [CropPolicy(margin=m, shift_y=s) for s in args.shifts for m in args.margins]
         # choose on Training faces, report on PublicTest: the test split never picks the runtime's default
-        select = crop_policy(crop_bundle, root, args.per_class, pols, args.threads, args.crop_detector, "train")
+        select = crop_policy(crop_bundle, root, args.per_class, pols, args.threads, args.crop_detector,
+                             args.select_split)
         report["crop_policy"] = crop_policy(crop_bundle, root, args.per_class, pols, args.threads,
                                             args.crop_detector, "test")
         report["crop_policy"]["select"] = select
+        if old_report is not None:
+            report["crop_policy"]["against"] = against(report, old_report)
     if args.alignment and not crop_timing_only:  # YuNet's landmarks are finer at a larger detection width
         report["alignment"] = [alignment(crop_bundle, root, args.per_class, args.threads, w)
                                for w in args.detect_widths]
@@ -701,6 +837,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         screenshot(crop_bundle, pool, args.screenshot, args.threads)
     report["peak_rss_mb"] = peak_rss_mb()
     write_report(args.out, report)
+    if args.json_out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json_out)), exist_ok=True)
+        with open(args.json_out + ".partial", "w") as f:
+            json.dump(report, f, indent=1, default=float)
+        os.replace(args.json_out + ".partial", args.json_out)
+        print("wrote {}".format(args.json_out), file=sys.stderr)
     print(json.dumps(report, default=float))
     print("wrote {}".format(args.out), file=sys.stderr)
     return 0
