@@ -129,6 +129,10 @@ def point_current(bundle: Path) -> Path:
     return link
 
 
+CROP_CHOSEN_ON = ("the validation slice of Training pasted into 640x480 frames, YuNet boxes "
+                  "(bench_robot.py --crop-policy --select-split val)")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ferry-release", description=__doc__.splitlines()[0])
     ap.add_argument("--report", default="reports/profile/profile.json", help="profile.json from profiles.run")
@@ -137,8 +141,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--artifact", help="release this passing artifact (name or sha256 prefix) instead of the best")
     ap.add_argument("--current", action="store_true", help="point <out's folder>/current at the new bundle")
     ap.add_argument("--crop-margin", type=float, help="the robot's crop margin per side on detector boxes (chosen "
-                    "on Training faces: benchmarks/bench_robot.py --crop-policy); recorded in the manifest")
+                    "on validation faces: benchmarks/bench_robot.py --crop-policy); recorded in the manifest")
     ap.add_argument("--crop-shift", type=float, default=0.0, help="with --crop-margin: the crop centre's shift down")
+    ap.add_argument("--crop-chosen-on", default=CROP_CHOSEN_ON, help="with --crop-margin: the faces the policy was "
+                    "chosen on, as the manifest records it")
     args = ap.parse_args(argv)
     setup_logging()
     report = Path(args.report)
@@ -148,8 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         crop = None
         if args.crop_margin is not None:
-            crop = {"margin": args.crop_margin, "shift_y": args.crop_shift,
-                    "chosen_on": "Training faces pasted into 640x480 frames, YuNet boxes (bench_robot.py --crop-policy)"}
+            crop = {"margin": args.crop_margin, "shift_y": args.crop_shift, "chosen_on": args.crop_chosen_on}
         out = release(report, Path(args.out) if args.out else None, args.name, args.artifact, crop)
         if args.current:
             point_current(out)
