@@ -91,14 +91,20 @@ class AugConfig:
             object.__setattr__(self, "framing_sha256", digest)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        for k in ("crop", "context_p"):  # likewise for crop training and frame context
-            if not d[k]:
-                d.pop(k)
-        if not self.framing:  # records and cache keys from before the framing fields stay as they were
-            for k in ("framing", "framing_p", "framing_jitter", "framing_sha256"):
-                d.pop(k)
-        return d
+        return without_unused(asdict(self))
+
+
+def without_unused(d: dict) -> dict:
+    """An AugConfig's dict without the augmentations it leaves off (crop training, frame context, framing), so that
+    records, cache keys and resume fingerprints from before those fields existed stay as they were."""
+    d = dict(d)
+    for k in ("crop", "context_p"):
+        if k in d and not d[k]:
+            d.pop(k)
+    if not d.get("framing"):
+        for k in ("framing", "framing_p", "framing_jitter", "framing_sha256"):
+            d.pop(k, None)
+    return d
 
 
 @functools.lru_cache(maxsize=8)

@@ -138,10 +138,19 @@ def _inert(loop: dict[str, Any], key: str) -> bool:
 
 def _semantic(fingerprint: Any) -> Any:
     """The fingerprint without execution-only settings (any ``loop`` table's EXECUTION_KEYS), so that a run
-    started with bf16 on an AMX machine can resume in fp32 on an AVX2 one."""
+    started with bf16 on an AMX machine can resume in fp32 on an AVX2 one, and without settings that change nothing
+    (inert loop keys, augmentations left off: ``augment.without_unused``), so that a run started before such a setting
+    existed still resumes."""
     if isinstance(fingerprint, dict):
-        return {k: ({kk: _semantic(vv) for kk, vv in v.items() if kk not in EXECUTION_KEYS and not _inert(v, kk)}
-                    if k == "loop" and isinstance(v, dict) else _semantic(v)) for k, v in fingerprint.items()}
+        out = {}
+        for k, v in fingerprint.items():
+            if k == "loop" and isinstance(v, dict):
+                out[k] = {kk: _semantic(vv) for kk, vv in v.items() if kk not in EXECUTION_KEYS and not _inert(v, kk)}
+            elif k == "aug" and isinstance(v, dict):
+                out[k] = _semantic(augment.without_unused(v))
+            else:
+                out[k] = _semantic(v)
+        return out
     if isinstance(fingerprint, list):
         return [_semantic(v) for v in fingerprint]
     return fingerprint
@@ -458,7 +467,8 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     state = TrainState()
     if resume_path.exists() or resume_path.is_symlink():
         meta = read_resume_meta(resume_path)
-        if not isinstance(meta["extra"], dict) or meta["extra"].get("fingerprint") != fingerprint:
+        # both sides through _semantic: a state saved before a key became inert or existed compares equal
+        if not isinstance(meta["extra"], dict) or _semantic(meta["extra"].get("fingerprint")) != fingerprint:
             raise ResumeError(f"{resume_path} belongs to another run (config or data differ); delete {work_dir} "
                               f"or pick another out_dir to start afresh")
         if meta["state"]["epoch"] > cfg.epochs:

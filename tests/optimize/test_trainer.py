@@ -372,6 +372,30 @@ def test_resume_ignores_execution_only_settings(tmp_path: Path, monkeypatch: pyt
                     fingerprint=fp3)
 
 
+
+def test_a_state_saved_before_an_augmentation_existed_still_resumes(tmp_path: Path) -> None:
+    """The committed crop-ablation state was saved before ``aug.context_p`` existed; a fingerprint that now carries
+    ``context_p = 0.0`` (off) is the same run, one with the context switched on is not."""
+    from dataclasses import asdict, replace
+
+    x, y = _data()
+    base = dict(epochs=2, batch_size=32, lr=3e-3, seed=0, patience=100)
+    aug = augment.AugConfig(crop=0.9)
+    old_aug = {k: v for k, v in asdict(aug).items() if k != "context_p"}  # as a config written before it existed
+    assert "context_p" in asdict(aug) and aug.context_p == 0.0
+
+    def run(aug_dict: dict, **kw):
+        return trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
+                           trainer.LoopConfig(**base, threads=1), aug, tmp_path,
+                           fingerprint={"config": {"loop": base, "aug": aug_dict}, "data": "d"}, **kw)
+
+    torch.manual_seed(0)
+    run(old_aug, max_epochs_this_run=1)
+    st = run(asdict(aug))  # today's config: context_p = 0.0 is there, and means the same run
+    assert st.epoch == 2 and len(st.history) == 2
+    with pytest.raises(trainer.ResumeError, match="belongs to another run"):
+        run(asdict(replace(aug, context_p=1.0)))
+
 # ------------------------------------------------------------------------ device selection (issue 20)
 def test_device_auto_is_the_cpu_without_cuda_and_cuda_is_never_a_silent_fallback(monkeypatch) -> None:
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
