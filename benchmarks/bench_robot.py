@@ -52,6 +52,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from ferry import hostinfo  # noqa: E402  (stdlib only)
+from ferry.io import atomic_path  # noqa: E402
 from ferry.stats import paired_test  # noqa: E402
 from ferry_robot import LABELS  # noqa: E402
 from ferry_robot.bundle import load_bundle  # noqa: E402
@@ -409,11 +410,14 @@ def crop_policy(bundle: Any, root: str, per_class: int, policies: Sequence[CropP
     return res
 
 
+def _best(policies: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+    """The most accurate policy of one split's results (ties go to the smaller change)."""
+    return max(policies, key=lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"])))
+
+
 def _chosen(cp: Dict[str, Any]) -> Dict[str, Any]:
-    """The policy a crop-policy run's selection split picks (ties go to the smaller change)."""
-    key = lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"]))  # noqa: E731
-    sel = cp.get("select") or cp
-    best = max(sel["policies"], key=key)
+    """``cp``'s entry for the policy its selection split picks (without one, its own best)."""
+    best = _best((cp.get("select") or cp)["policies"])
     return next(p for p in cp["policies"] if (p["margin"], p["shift_y"]) == (best["margin"], best["shift_y"]))
 
 
@@ -596,8 +600,7 @@ def _crop_section(r: Dict[str, Any]) -> List[str]:
                  cp["acc_original_found"], lo, hi, cp["n_found"]))
     C.append("")
     sel = cp.get("select")
-    key = lambda p: (round(p["acc"], 6), -abs(p["margin"]) - abs(p["shift_y"]))  # noqa: E731 (ties: smaller change)
-    chosen = max(sel["policies"], key=key) if sel else None
+    chosen = _best(sel["policies"]) if sel else None
     where = SELECT_WHERE.get(sel.get("split", "train") if sel else "train")
     if sel:
         C.append("")
@@ -621,13 +624,12 @@ def _crop_section(r: Dict[str, Any]) -> List[str]:
         C.append(row)
     C.append("")
     if sel:
-        on_test = next(p for p in cp["policies"] if (p["margin"], p["shift_y"]) == (chosen["margin"],
-                                                                                   chosen["shift_y"]))
+        on_test = _chosen(cp)
         C.append("Chosen on {} (ties go to the smaller change): margin {:+.2f}, shift {:+.2f}; on the "
                  "test faces it gives {:.1%} against {:.1%} on the original crops.".format(
                      where[0], chosen["margin"], chosen["shift_y"], on_test["acc"], cp["acc_original_found"]))
     else:
-        best = max(cp["policies"], key=key)
+        best = _best(cp["policies"])
         C.append("Best on these faces (ties go to the smaller change): margin {:+.2f}, shift {:+.2f} ({:.1%} vs "
                  "{:.1%} on the original crops).".format(best["margin"], best["shift_y"], best["acc"],
                                                         cp["acc_original_found"]))
@@ -822,7 +824,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             print("{}: skipped — {}".format(key, report[key + "_note"]), file=sys.stderr)
     if args.crop_policy and not crop_timing_only:
         pols = [CropPolicy(margin=m, shift_y=s) for s in args.shifts for m in args.margins]
-        # choose on Training faces, report on PublicTest: the test split never picks the runtime's default
+        # choose on --select-split faces, report on PublicTest: the test split never picks the runtime's default
         select = crop_policy(crop_bundle, root, args.per_class, pols, args.threads, args.crop_detector,
                              args.select_split)
         report["crop_policy"] = crop_policy(crop_bundle, root, args.per_class, pols, args.threads,
@@ -838,10 +840,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     report["peak_rss_mb"] = peak_rss_mb()
     write_report(args.out, report)
     if args.json_out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json_out)), exist_ok=True)
-        with open(args.json_out + ".partial", "w") as f:
-            json.dump(report, f, indent=1, default=float)
-        os.replace(args.json_out + ".partial", args.json_out)
+        with atomic_path(args.json_out) as tmp:
+            tmp.write_text(json.dumps(report, indent=1, default=float))
         print("wrote {}".format(args.json_out), file=sys.stderr)
     print(json.dumps(report, default=float))
     print("wrote {}".format(args.out), file=sys.stderr)
