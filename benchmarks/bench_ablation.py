@@ -139,6 +139,19 @@ def progress(out_root: Path, name: str) -> dict:
             "val_curve": [round(h["val_acc"], 4) for h in hist]}
 
 
+def _cached_preds(path: Path, sha256: str, test_y) -> dict:
+    """A finished trial's PublicTest predictions per TTA mode from an earlier scoring (``OUT/<trial>/test_preds.npz``),
+    when they are of this checkpoint (sha256) and these test labels; else {} and the trial is scored again."""
+    import numpy as np
+
+    if not path.is_file():
+        return {}
+    with np.load(path, allow_pickle=False) as z:
+        if str(z["sha256"]) != sha256 or not np.array_equal(z["test_y"], test_y):
+            return {}
+        return {mode: z[mode] for mode in TTAS if mode in z.files}
+
+
 def score(out_root: Path, names: list[str]) -> dict:
     import numpy as np
 
@@ -166,12 +179,17 @@ def score(out_root: Path, names: list[str]) -> dict:
         if data is None:
             data = prepare(DataConfig(), model.preprocess)
         row["test"] = {}
+        cached = _cached_preds(out_root / name / "test_preds.npz", art["sha256"], data.test_y)
         for mode in TTAS:
-            pred = predict(model, data.test_x, mode).argmax(1)
+            pred = cached[mode] if mode in cached else predict(model, data.test_x, mode).argmax(1)
             preds[(name, mode)] = pred
             k, n = int((pred == data.test_y).sum()), len(pred)
             lo, hi = stats.wilson_ci(k, n)
             row["test"][mode] = {"acc": k / n, "n": n, "ci98": [lo, hi]}
+        if len(cached) < len(TTAS):
+            (out_root / name).mkdir(parents=True, exist_ok=True)
+            np.savez(out_root / name / "test_preds.npz", sha256=art["sha256"], test_y=data.test_y,
+                     **{mode: preds[(name, mode)] for mode in TTAS})
     for name in names:
         if name != "base" and rows[name].get("finished") and rows.get("base", {}).get("finished"):
             for mode in TTAS:

@@ -9,8 +9,10 @@ bundles stay where they are for rollback.
 
 Best = the report's ``release_candidate``, which the profile chose among the passing artifacts (``profiles.gate.best``:
 highest lower bound of the accuracy CI, then the smallest file, then the fastest batch-1 p95); release reads that
-choice rather than re-ranking. ``--artifact`` picks a passing artifact by name or sha256 prefix instead. Exits 1 when
-no artifact passed, 2 on bad input; prints the bundle's path and manifest summary as JSON on stdout.
+choice rather than re-ranking; a report measured under several TTA modes (``--tta flip,none``) chose the mode too,
+and the bundle's manifest carries it. ``--artifact`` picks a passing artifact by name or sha256 prefix instead
+(``NAME@MODE`` for one mode). Exits 1 when no artifact passed, 2 on bad input; prints the bundle's path and manifest
+summary as JSON on stdout.
 """
 
 from __future__ import annotations
@@ -34,13 +36,22 @@ class ReleaseError(ValueError):
     """Nothing can be released from this report (names the report and what to do)."""
 
 
+def _label(r: Measurement, multi: bool) -> str:
+    return f"{r.name}@{r.tta}" if multi else r.name
+
+
 def choose(report: ProfileReport, which: str | None = None) -> Measurement:
+    """The record to release: the report's ``release_candidate`` or, with ``which`` (a name or sha256 prefix, with
+    ``@MODE`` to pick one TTA mode of a report that measured several: ``NAME@none``), that passing record."""
     recs = report.artifacts
+    multi = len({r.tta for r in recs}) > 1
     if which:
-        hits = [r for r in recs if r.name == which or r.sha256.startswith(which)]
+        key, _, mode = which.partition("@")
+        hits = [r for r in recs if (r.name == key or r.sha256.startswith(key)) and (not mode or r.tta == mode)]
         if len(hits) != 1:
-            raise ReleaseError(f"--artifact {which!r} matches {len(hits)} measured artifacts; names: "
-                               f"{[r.name for r in recs]}")
+            raise ReleaseError(f"--artifact {which!r} matches {len(hits)} measured records; "
+                               + ("give NAME@MODE; " if multi and len(hits) > 1 else "")
+                               + f"records: {[_label(r, multi) for r in recs]}")
         if not hits[0].passed:
             raise ReleaseError(f"{which}: did not pass the gate: {hits[0].verdict.summary()}")
         return hits[0]
@@ -48,15 +59,15 @@ def choose(report: ProfileReport, which: str | None = None) -> Measurement:
     # reads that choice, and still refuses it unless its record says it passed
     passing = [r for r in recs if r.passed]
     if not passing:
-        lines = [f"{r.name}: {r.verdict.summary()}" for r in recs]
+        lines = [f"{_label(r, multi)}: {r.verdict.summary()}" for r in recs]
         raise ReleaseError("no artifact passed profile {!r}; nothing to release:\n  ".format(report.profile["name"])
                            + "\n  ".join(lines))
     rc = report.release_candidate
-    chosen = next((r for r in passing if rc is not None and r.sha256 == rc.sha256), None)
-    if chosen is None:
-        raise ReleaseError(f"the report's release_candidate {rc and rc.name!r} is not one of its passing records; "
-                           "rerun `nox -s profile`, or pick one with --artifact")
-    return chosen
+    chosen = [r for r in passing if rc is not None and r.sha256 == rc.sha256 and (rc.tta is None or r.tta == rc.tta)]
+    if len(chosen) != 1:
+        raise ReleaseError(f"the report's release_candidate {rc and rc.name!r} (tta {rc and rc.tta!r}) is not one of "
+                           "its passing records; rerun `nox -s profile`, or pick one with --artifact")
+    return chosen[0]
 
 
 MAX_REPORT_BYTES = 64 << 20
@@ -105,8 +116,8 @@ def release(report_path: Path, out_dir: Path | None, name: str | None = None, wh
     art = Artifact.load(chosen.path)  # verifies the file still has the measured sha256
     out = write_bundle(art, chosen, report, out_dir, name, tta=chosen.tta, crop=crop)
     a = chosen.accuracy
-    log.info("release: %s (%s, %s) -> %s: accuracy %.4f [98%% CI %.4f, %.4f] n=%d, %.3f MB, face p95 %.2f ms",
-             chosen.name, chosen.stage, chosen.sha256[:12], out, a.accuracy, a.ci98_low, a.ci98_high, a.n,
+    log.info("release: %s (%s, %s, tta %s) -> %s: accuracy %.4f [98%% CI %.4f, %.4f] n=%d, %.3f MB, face p95 %.2f ms",
+             chosen.name, chosen.stage, chosen.sha256[:12], chosen.tta, out, a.accuracy, a.ci98_low, a.ci98_high, a.n,
              chosen.size.mb, chosen.latency.face.p95_ms)
     return out
 
@@ -138,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", default="reports/profile/profile.json", help="profile.json from profiles.run")
     ap.add_argument("--out", help="bundle folder to write (replaced atomically; default models/release/NAME)")
     ap.add_argument("--name", help="bundle name (default: the artifact's name)")
-    ap.add_argument("--artifact", help="release this passing artifact (name or sha256 prefix) instead of the best")
+    ap.add_argument("--artifact", help="release this passing artifact (name or sha256 prefix; NAME@MODE for one TTA "
+                    "mode of a report that measured several) instead of the best")
     ap.add_argument("--current", action="store_true", help="point <out's folder>/current at the new bundle")
     ap.add_argument("--crop-margin", type=float, help="the robot's crop margin per side on detector boxes (chosen "
                     "on validation faces: benchmarks/bench_robot.py --crop-policy); recorded in the manifest")

@@ -426,10 +426,15 @@ class Measurement(_Record):
 
 @dataclass(frozen=True)
 class ReleaseCandidate(_Record):
-    """The passing measurement the profile chose to ship (``profiles.gate.best``)."""
+    """The passing measurement the profile chose to ship (``profiles.gate.best``): an artifact and the TTA mode it
+    was measured and passed under (None in reports written before a run could measure several modes: then the
+    report's one mode)."""
     name: str
     sha256: str
     path: str
+    tta: str | None = None
+
+    OMIT_NONE = ("tta",)
 
 
 @dataclass(frozen=True, kw_only=True)

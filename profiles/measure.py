@@ -23,6 +23,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -412,13 +413,25 @@ def _run_worker(kind: str, spec: dict[str, Any], work_dir: Path, tag: str, timeo
     return json.loads(out_path.read_text())
 
 
-def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta: str = "none") -> Measurement:
-    """Every figure of one artifact (an :class:`models.artifact.Artifact`) against ``profile``, run as the robot
-    would run it under test-time augmentation ``tta`` (``ferry_robot.tta``: accuracy and latency both)."""
+def _tag(art, tta: str) -> str:
+    return f"{art.name}-{art.sha256[:12]}".replace("/", "_") + ("" if tta == "none" else f"-tta_{tta}")
+
+
+def _timeout(profile) -> float:
+    return 4 * profile.measure.max_seconds + 600
+
+
+def measure_latency(art, profile, data_dir: str | Path | None, work_dir: str | Path,
+                    tta: str = "none") -> Measurement:
+    """The machine's figures of one artifact (size, counts, latency, whole frame, RSS) under ``tta``, without
+    accuracy: :func:`add_accuracy` completes the record. ``data_dir`` only supplies the whole frame's faces.
+
+    ``profiles.run`` times every artifact before it scores any: an accuracy pass (a torch teacher at full load
+    for minutes) leaves the host's load average high, and a latency run right after it reads as a busy host."""
     work_dir = Path(work_dir)
     path = Path(art.path)
     kind = kind_of(path)
-    tag = f"{art.name}-{art.sha256[:12]}".replace("/", "_") + ("" if tta == "none" else f"-tta_{tta}")
+    tag = _tag(art, tta)
     counts = {k: int(art.metrics[k]) for k in ("params", "macs") if isinstance(art.metrics.get(k), (int, float))}
     source = "record"
     io = None
@@ -436,7 +449,6 @@ def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta
             "tta": tta}
     labels = list(art.labels)
     output_kind = io.output_kind if io is not None else "logits"
-    timeout = 4 * m.max_seconds + 600
     t0 = time.perf_counter()
     fs = profile.frame
     frame_spec = {"rate_hz": fs.rate_hz, "faces": fs.faces, "detector": fs.detector, "detect_width": fs.detect_width,
@@ -445,26 +457,49 @@ def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta
         "warmup": m.warmup, "runs": m.runs, "runs_frame": m.runs_frame, "max_seconds": m.max_seconds,
         "min_runs": m.min_runs}, "faces_per_frame": profile.latency.faces_per_frame, "labels": labels,
         "output_kind": output_kind, "frame": frame_spec, "data": None if data_dir is None else str(data_dir)},
-        work_dir, tag, timeout)
+        work_dir, tag, _timeout(profile))
     lat = _summarise_latency(raw, work_dir / f"{tag}.timings.npz", f"{path}: latency worker")
-    acc = preds = None
-    if data_dir is not None:
-        preds = work_dir / f"{tag}.preds.npz"
-        acc = _parse(Accuracy, _run_worker("accuracy", {**base, "data": str(data_dir), "labels": labels,
-                                                        "output_kind": output_kind, "preds": str(preds)},
-                                           work_dir, tag, timeout), f"{path}: accuracy worker")
-    rec = Measurement(name=art.name, stage=art.stage, kind=kind, path=str(path), tta=tta, sha256=art.sha256,
-                      parent_sha256=art.parent_sha256, lineage=art.lineage, preprocessing=art.preprocessing,
-                      size=size, io=io, params=counts.get("params"), macs=counts.get("macs"),
-                      counts_source=source if counts else None, labels=labels, latency=lat,
-                      rss_peak_mb=lat.rss_peak_mb, accuracy=acc, preds=None if preds is None else str(preds),
-                      measure_wall_s=time.perf_counter() - t0)
-    pl = lat.pipeline
-    log.info("measure: %s (%s): %.2f MB, face p95 %.2f ms, frame(%d) p95 %.2f ms%s, RSS %.0f MB%s [%s, %s]",
-             art.name, art.stage, size.mb, lat.face.p95_ms, lat.frame.faces, lat.frame.p95_ms,
+    return Measurement(name=art.name, stage=art.stage, kind=kind, path=str(path), tta=tta, sha256=art.sha256,
+                       parent_sha256=art.parent_sha256, lineage=art.lineage, preprocessing=art.preprocessing,
+                       size=size, io=io, params=counts.get("params"), macs=counts.get("macs"),
+                       counts_source=source if counts else None, labels=labels, latency=lat,
+                       rss_peak_mb=lat.rss_peak_mb, measure_wall_s=time.perf_counter() - t0)
+
+
+def add_accuracy(rec: Measurement, art, profile, data_dir: str | Path, work_dir: str | Path) -> Measurement:
+    """``rec`` (from :func:`measure_latency`) with the accuracy on ``data_dir``'s test split under ``rec.tta`` and
+    its per-item predictions (``work_dir/<tag>.preds.npz``) for the paired comparisons."""
+    work_dir = Path(work_dir)
+    tag = _tag(art, rec.tta)
+    t0 = time.perf_counter()
+    preds = work_dir / f"{tag}.preds.npz"
+    spec = {"path": rec.path, "kind": rec.kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing,
+            "tta": rec.tta, "data": str(data_dir), "labels": list(rec.labels),
+            "output_kind": rec.io.output_kind if rec.io is not None else "logits", "preds": str(preds)}
+    acc = _parse(Accuracy, _run_worker("accuracy", spec, work_dir, tag, _timeout(profile)),
+                 f"{rec.path}: accuracy worker")
+    return replace(rec, accuracy=acc, preds=str(preds),
+                   measure_wall_s=(rec.measure_wall_s or 0.0) + time.perf_counter() - t0)
+
+
+def log_measurement(rec: Measurement) -> None:
+    lat, acc, pl = rec.latency, rec.accuracy, rec.latency.pipeline
+    log.info("measure: %s (%s%s): %.2f MB, face p95 %.2f ms, frame(%d) p95 %.2f ms%s, RSS %.0f MB%s [%s, %s]",
+             rec.name, rec.stage, "" if rec.tta == "none" else f", tta {rec.tta}", rec.size.mb, lat.face.p95_ms,
+             lat.frame.faces, lat.frame.p95_ms,
              f", whole frame ({pl.detector}, {pl.faces} faces) p95 {pl.total.p95_ms:.2f} ms" if pl else "",
              lat.rss_peak_mb, f", acc {acc.accuracy:.4f} [98% {acc.ci98_low:.4f}, {acc.ci98_high:.4f}] n={acc.n}"
              if acc else "", lat.host.cpu, ",".join(lat.host.isa))
+
+
+def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta: str = "none") -> Measurement:
+    """Every figure of one artifact (an :class:`models.artifact.Artifact`) against ``profile``, run as the robot
+    would run it under test-time augmentation ``tta`` (``ferry_robot.tta``: accuracy and latency both): latency
+    first, then accuracy when ``data_dir`` is given."""
+    rec = measure_latency(art, profile, data_dir, work_dir, tta)
+    if data_dir is not None:
+        rec = add_accuracy(rec, art, profile, data_dir, work_dir)
+    log_measurement(rec)
     return rec
 
 

@@ -133,6 +133,15 @@ def _si(n: Any) -> str:
     return f"{n:.0f}"
 
 
+def _multi_tta(report: ProfileReport) -> bool:
+    return len({r.tta for r in report.artifacts}) > 1
+
+
+def _shown(report: ProfileReport, r: Measurement) -> str:
+    """A record's name in the tables; with the TTA mode when the run measured several (each mode is a record)."""
+    return f"`{r.name}`" + (f" @ {r.tta}" if _multi_tta(report) else "")
+
+
 def table(report: ProfileReport, peers: dict[str, Any] | None = None,
           quoted: tuple[QuotedRow, ...] = PAPER_TABLE1) -> str:
     """Table 1: quoted rows (marked), then ferry's measured artifacts, then the measured peers."""
@@ -152,7 +161,7 @@ def table(report: ProfileReport, peers: dict[str, Any] | None = None,
         ci, nci = (a.ci(level), a.normal_ci(level)) if a else (None, None)
         verdict = "**pass**" if v.passed else f"fail ({len(v.violations)})"
         rows.append("| " + " | ".join([
-            f"`{r.name}`", r.stage, _f(a and a.accuracy, ".4f"),
+            f"{_shown(report, r)}", r.stage, _f(a and a.accuracy, ".4f"),
             f"[{_f(ci[0], '.4f')}, {_f(ci[1], '.4f')}]" if a else "—",
             f"[{_f(nci[0], '.4f')}, {_f(nci[1], '.4f')}]" if a else "—",
             (f"{t.diff:+.4f} [{t.ci(level)[0]:+.4f}, {t.ci(level)[1]:+.4f}], p={t.mcnemar_p:.2g}") if t
@@ -242,16 +251,17 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
     ]
     rc = report.release_candidate
     lines += [f"Release candidate (highest CI lower bound, then smallest, then fastest): "
-              f"`{rc.name}` ({rc.sha256[:12]})" if rc else "Release candidate: none — no artifact passes.", ""]
+              f"`{rc.name}` ({rc.sha256[:12]})" + (f", TTA {rc.tta}" if rc.tta and _multi_tta(report) else "")
+              if rc else "Release candidate: none — no artifact passes.", ""]
     lines += ["## Latency detail", "", "| Model | face runs | face p95 95% CI ms | model-only p95 ms | frame runs | "
               "load s | host load (1 min) |", "|---|---|---|---|---|---|---|"]
     for r in report.artifacts:
         L = r.latency
         if L is None:
-            lines.append(f"| `{r.name}` | not measured: {(r.error or '?').splitlines()[0][:120]} | | | | | |")
+            lines.append(f"| {_shown(report, r)} | not measured: {(r.error or '?').splitlines()[0][:120]} | | | | | |")
             continue
         mo = L.face_model_only
-        lines.append(f"| `{r.name}` | {L.face.runs} | [{L.face.p95_ci95_low_ms:.2f}, {L.face.p95_ci95_high_ms:.2f}] "
+        lines.append(f"| {_shown(report, r)} | {L.face.runs} | [{L.face.p95_ci95_low_ms:.2f}, {L.face.p95_ci95_high_ms:.2f}] "
                      f"| {_f(mo and mo.p95_ms, '.2f')} | {L.frame.runs} | {L.load_s:.2f} | {L.host.loadavg_1m} |")
     fs = p.get("frame") or {}
     if fs.get("rate_hz"):
@@ -267,7 +277,7 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
             pl = r.latency and r.latency.pipeline
             if not pl:
                 continue
-            lines.append(f"| `{r.name}` | {pl.detector} @ {pl.detect_width or w} | "
+            lines.append(f"| {_shown(report, r)} | {pl.detector} @ {pl.detect_width or w} | "
                          f"{pl.detected_mean:.2f} of {pl.faces} | {pl.detect.p95_ms:.2f} | "
                          f"{pl.classify.p95_ms:.2f} | {pl.render.p95_ms:.2f} | "
                          f"{pl.total.median_ms:.2f} | {pl.total.p95_ms:.2f} |")
@@ -278,7 +288,7 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
         lines += ["| Model | macro-F1 | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
         for r in measured:
             cells = [f"{c.recall:.3f} [{c.ci_low:.2f}, {c.ci_high:.2f}] n={c.n}" for c in r.accuracy.per_class.values()]
-            lines.append(f"| `{r.name}` | {r.accuracy.macro_f1:.4f} | " + " | ".join(cells) + " |")
+            lines.append(f"| {_shown(report, r)} | {r.accuracy.macro_f1:.4f} | " + " | ".join(cells) + " |")
         for r in _peer_rows(peers):
             a = r["accuracy"]
             if "per_class" not in a:
@@ -292,7 +302,7 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
     for r in report.artifacts:
         for what, t in (("teacher", r.vs_teacher), ("parent", r.vs_parent)):
             if t:
-                lines.append(f"| `{r.name}` | {what} `{t.name}` | {t.n} | {t.a_only} | {t.b_only} "
+                lines.append(f"| {_shown(report, r)} | {what} `{t.name}` | {t.n} | {t.a_only} | {t.b_only} "
                              f"| {t.diff:+.4f} | [{t.diff_ci95_low:+.4f}, {t.diff_ci95_high:+.4f}] | "
                              f"[{t.diff_ci98_low:+.4f}, {t.diff_ci98_high:+.4f}] | {t.mcnemar_p:.3g} |")
     for r in _peer_rows(peers):
@@ -304,7 +314,7 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
     lines += ["", "## Gate", ""]
     for r in report.artifacts:
         v = r.verdict
-        lines.append(f"- `{r.name}` ({r.sha256[:12]}): **{'pass' if v.passed else 'fail'}**")
+        lines.append(f"- {_shown(report, r)} ({r.sha256[:12]}): **{'pass' if v.passed else 'fail'}**")
         for c in v.violations:
             u = f" {c.unit}" if c.unit else ""
             lines.append(f"  - {c.check}: observed {c.observed}{u}, limit {c.limit}{u} — {c.suggestion}")
@@ -368,7 +378,8 @@ def _scatter(report: ProfileReport, xkey: str, xlabel: str, path: Path, log_x: b
                     fmt="*" if r.pareto else "o", ms=13 if r.pareto else 7, capsize=4,
                     color="tab:green" if r.passed else "tab:red", ecolor="0.3", zorder=3)
         mark(str(i), x, a.accuracy, "black")
-        lines.append((f"{i:>2} {_short(r.name)} ({r.stage}) {a.accuracy * 100:.2f} %, {x:.3g}"
+        tta = f" @{r.tta}" if _multi_tta(report) else ""
+        lines.append((f"{i:>2} {_short(r.name + tta)} ({r.stage}) {a.accuracy * 100:.2f} %, {x:.3g}"
                       f"{' ★' if r.pareto else ''}", "black"))
     first = True
     for j, r in enumerate(_peer_rows(peers), 1):  # measured here: CI error bars, blue squares
@@ -452,7 +463,8 @@ def confusion_plot(report: ProfileReport, path: Path) -> None:
                       fontsize=7)
         ax.set_xlabel("predicted", fontsize=8)
         ax.set_ylabel("true (n)", fontsize=8)
-        ax.set_title(f"{r.name} ({r.stage})\nacc {r.accuracy.accuracy:.4f}", fontsize=8)
+        tta = f" @ {r.tta}" if _multi_tta(report) else ""
+        ax.set_title(f"{r.name}{tta} ({r.stage})\nacc {r.accuracy.accuracy:.4f}", fontsize=8)
     fig.suptitle("Confusion matrices (counts; colour = row-normalised recall)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)

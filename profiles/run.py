@@ -3,6 +3,8 @@
 ``python -m profiles.run [ARTIFACTS...] --profile profiles/tiago_pp.toml --data DIR --out reports/profile``
 
 ARTIFACTS are artifact files or their ``.artifact.json`` records (default: every record under ``artifacts/``).
+``--tta flip,none`` measures each under each mode (one record per artifact and mode), and the gate chooses among
+them: a profile with a tight budget (``profiles/tiago_pp_crowd.toml``: 8 faces at 30 Hz) can take a cheaper mode.
 Teachers and parents named in their lineage are looked up under ``--search`` (default ``artifacts/``) and measured
 too, so each artifact gets its paired comparison. Exits 1 when no artifact passes (the reasons go to stderr), 2 on
 bad input. Writes ``OUT/profile.json`` (every figure), ``OUT/profile.md`` and the plots.
@@ -22,7 +24,7 @@ from ferry.config import ConfigError, setup_logging
 from ferry.data import resolve_data_dir
 from ferry.io import sha256_file, write_json_atomic
 from models.artifact import RECORD_SUFFIX, Artifact, ArtifactError
-from models.measurement import Host, Paired, ProfileReport, ReleaseCandidate
+from models.measurement import Host, Measurement, Paired, ProfileReport, ReleaseCandidate
 from profiles import gate as gating
 from profiles import measure as meas
 from profiles.profile import RobotProfile, load_profile
@@ -67,37 +69,70 @@ def with_references(arts: list[Artifact], index: list[Artifact]) -> list[Artifac
     return list(extra.values()) + arts
 
 
+def parse_tta(text: str) -> tuple[str, ...]:
+    """``--tta``: one mode or a comma list (``flip,none``), each one of ``ferry_robot.tta.MODES``; ValueError names
+    the bad one."""
+    from ferry_robot.tta import MODES
+
+    modes = tuple(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
+    bad = [t for t in modes if t not in MODES]
+    if bad or not modes:
+        raise ValueError(f"--tta {text!r}: {', '.join(map(repr, bad)) or 'nothing'} is not a test-time augmentation; "
+                         f"give one of {', '.join(MODES)} or a comma list of them (e.g. flip,none)")
+    return modes
+
+
 def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Path | None, out_dir: Path,
                       profile_path: Path | None = None, command: str | None = None,
-                      tta: str = "none", embedded: bool = False) -> ProfileReport:
-    """Measure, pair and gate every artifact; returns the report (also written as OUT/profile.json)."""
+                      tta: str | tuple[str, ...] = "none", embedded: bool = False) -> ProfileReport:
+    """Measure, pair and gate every artifact under every TTA mode in ``tta``; returns the report (also written as
+    OUT/profile.json).
+
+    Each (artifact, mode) is one record: the robot runs a model under one mode, and a slower mode is another
+    setting of the same file, so the gate can choose a cheaper mode where a profile's budget excludes the better
+    one. Pairs (teacher, parent) are taken under the same mode. Every latency is measured before any accuracy
+    pass, so no timing follows minutes of a torch teacher's full-load evaluation."""
     from tqdm import tqdm
 
+    modes = parse_tta(tta) if isinstance(tta, str) else tuple(tta)
     work = out_dir / "work"
     arts = sorted(arts, key=lambda a: (len(a.lineage), a.name))  # teachers first, then their descendants
-    measured = []
-    for art in tqdm(arts, desc="profile", unit="artifact", file=sys.stderr):
+    jobs = [(a, m) for a in arts for m in modes]
+    measured: dict[tuple[str, str], Measurement] = {}
+    for art, mode in tqdm(jobs, desc="profile: latency", unit="run", file=sys.stderr):
         try:
-            measured.append(meas.measure(art, profile, data_dir, work, tta))
+            measured[art.sha256, mode] = meas.measure_latency(art, profile, data_dir, work, mode)
         except meas.MeasureError as e:  # one broken artifact must not hide the others' figures
-            log.error("profile: %s: %s", art.name, e)
-            measured.append(meas.failed_record(art, str(e)))
-    by_sha = {r.sha256: r for r in measured}
+            log.error("profile: %s (tta %s): %s", art.name, mode, e)
+            measured[art.sha256, mode] = dataclasses.replace(meas.failed_record(art, str(e)), tta=mode)
+    if data_dir is not None:
+        for art, mode in tqdm(jobs, desc="profile: accuracy", unit="run", file=sys.stderr):
+            r = measured[art.sha256, mode]
+            if r.error is not None:
+                continue
+            try:
+                measured[art.sha256, mode] = meas.add_accuracy(r, art, profile, data_dir, work)
+            except meas.MeasureError as e:
+                log.error("profile: %s (tta %s): %s", art.name, mode, e)
+                measured[art.sha256, mode] = dataclasses.replace(meas.failed_record(art, str(e)), tta=mode)
+    for r in measured.values():
+        if r.error is None:
+            meas.log_measurement(r)
     records = []
-    for r in measured:
-        a = next(x for x in arts if x.sha256 == r.sha256)
-        t_sha, p_sha = teacher_of(a), a.parent_sha256
+    for art, mode in jobs:
+        r = measured[art.sha256, mode]
+        t_sha, p_sha = teacher_of(art), art.parent_sha256
         pairs = {}
         for label, sha in (("teacher", t_sha), ("parent", p_sha)):
-            ref = by_sha.get(sha) if sha else None
+            ref = measured.get((sha, mode)) if sha else None
             if ref is not None and ref.preds and r.preds:
                 pairs[label] = Paired(name=ref.name, stage=ref.stage, sha256=sha, **meas.paired(ref.preds, r.preds))
         v = gating.gate(r, profile, pairs.get("teacher"), pairs.get("parent"), teacher_expected=t_sha is not None,
                         parent_expected=p_sha is not None and profile.accuracy.max_drop_vs_parent is not None
-                        and p_sha in by_sha, embedded=embedded)
+                        and (p_sha, mode) in measured, embedded=embedded)
         records.append(dataclasses.replace(r, vs_teacher=pairs.get("teacher"), vs_parent=pairs.get("parent"),
                                            verdict=v))
-        log.info("gate: %s: %s", r.name, v.summary())
+        log.info("gate: %s%s: %s", r.name, "" if len(modes) == 1 else f" (tta {mode})", v.summary())
         for w in v.warnings:
             log.warning("gate: %s: %s", r.name, w)
     from profiles.report import pareto
@@ -112,9 +147,10 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
         embedded_default=embedded,
         host=Host.from_dict(meas.host_info(profile.cpu.cores), "this host"),
         command=command,
-        tta=tta,
+        tta=",".join(modes),
         artifacts=records,
-        release_candidate=None if chosen is None else ReleaseCandidate(chosen.name, chosen.sha256, chosen.path),
+        release_candidate=None if chosen is None else ReleaseCandidate(chosen.name, chosen.sha256, chosen.path,
+                                                                       chosen.tta),
     )
     write_json_atomic(out_dir / "profile.json", report.to_dict())
     return report
@@ -130,13 +166,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--search", default="artifacts", help="where to find teachers/parents and default artifacts")
     ap.add_argument("--no-references", action="store_true", help="measure only the named artifacts")
     ap.add_argument("--publish", metavar="DIR", help="also copy profile.md and the PNGs to DIR (e.g. docs/bench)")
-    ap.add_argument("--tta", default="none", choices=["none", "flip", "tencrop"],
-                    help="measure every artifact as the robot runs it under this test-time augmentation (accuracy "
-                         "and latency); the release manifest then carries it")
+    ap.add_argument("--tta", default="none", help="measure every artifact as the robot runs it under this "
+                    "test-time augmentation (none, flip, tencrop; accuracy and latency), or under each of a comma "
+                    "list (flip,none): every mode is then its own record, and the gate chooses the artifact and "
+                    "the mode; the release manifest carries the chosen mode")
     ap.add_argument("--peers", metavar="FILE", help="bench_peers.py --json-out file: the peer's rows in the report")
     args = ap.parse_args(argv)
     setup_logging()
     try:
+        modes = parse_tta(args.tta)
         profile = load_profile(args.profile)
         data_dir = resolve_data_dir(args.data)
         embedded = data_dir is None
@@ -163,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     import shlex
 
     command = "python -m profiles.run " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
-    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command, args.tta, embedded)
+    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command, modes, embedded)
     from profiles.report import write_report
 
     paths = write_report(report, out, args.peers)
@@ -175,14 +213,15 @@ def main(argv: list[str] | None = None) -> int:
         for p in paths.values():
             shutil.copyfile(p, pub / p.name)
         log.info("profile: published %s to %s", ", ".join(p.name for p in paths.values()), pub)
-    passed = [r.name for r in report.artifacts if r.passed]
+    multi = len(modes) > 1
+    passed = [r.name + (f"@{r.tta}" if multi else "") for r in report.artifacts if r.passed]
     log.info("profile: %d/%d artifacts pass %s; report %s", len(passed), len(report.artifacts), profile.name,
              paths["markdown"])
     rc = report.release_candidate
     print(json.dumps({"report": str(out / "profile.json"), "markdown": str(paths["markdown"]), "passed": passed,
                       "release_candidate": None if rc is None else rc.to_dict(), "embedded_default": embedded}))
     if rc is not None:
-        log.info("profile: would ship %s (%s)%s", rc.name, rc.path,
+        log.info("profile: would ship %s (%s, tta %s)%s", rc.name, rc.path, rc.tta,
                  " — measured on the EMBEDDED DEFAULT: run with --data FER2013 before releasing" if embedded else "")
     if not passed:
         log.error("%s", gating.GateError(profile.name, [r.verdict for r in report.artifacts]))

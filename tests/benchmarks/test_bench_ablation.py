@@ -40,3 +40,16 @@ def test_a_finished_trial_is_committed_once_and_not_trained_again(tmp_path, monk
     assert ab.finished("crop", clone) is None  # a trial without a checkpoint is not finished
     with pytest.raises(AssertionError, match="trained again"):
         ab.run_trial("crop", clone, [])  # ... and trains
+
+
+def test_scored_predictions_are_reused_only_for_the_same_checkpoint_and_labels(tmp_path):
+    import numpy as np
+
+    y = np.arange(10) % 7
+    path = tmp_path / "test_preds.npz"
+    assert ab._cached_preds(path, "a" * 64, y) == {}  # nothing scored yet
+    np.savez(path, sha256="a" * 64, test_y=y, **{m: (y + i) % 7 for i, m in enumerate(ab.TTAS)})
+    got = ab._cached_preds(path, "a" * 64, y)
+    assert set(got) == set(ab.TTAS) and np.array_equal(got["flip"], (y + 1) % 7)
+    assert ab._cached_preds(path, "b" * 64, y) == {}  # another checkpoint
+    assert ab._cached_preds(path, "a" * 64, (y + 1) % 7) == {}  # other test labels

@@ -244,3 +244,81 @@ def test_profile_under_flip_tta_measures_what_the_robot_runs(tmp_path, chain, fe
     assert preds["y_pred"].shape == (len(d),)
     bundle = release.release(out / "profile.json", tmp_path / "bundle", which="fixture_student")
     assert load_bundle(str(bundle)).tta == "flip"
+
+
+def test_several_tta_modes_are_records_the_gate_chooses_among(tmp_path, monkeypatch):
+    """``--tta flip,none``: each (artifact, mode) is a record, paired with its teacher under the same mode; every
+    latency is timed before any accuracy pass; the standard profile keeps the better mode (flip), the crowd
+    profile's whole frame (8 faces at 30 Hz) leaves only none, and release takes the mode the report chose."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from export import release
+    from models.measurement import ProfileReport
+    from profiles import measure as meas
+    from profiles.report import markdown
+
+    crowd = load_profile(Path(__file__).parents[2] / "profiles" / "tiago_pp_crowd.toml")
+    assert crowd.frame.faces == crowd.latency.faces_per_frame == 8 and crowd.frame.rate_hz == TIAGO.frame.rate_hz
+    T, S = "c" * 64, "d" * 64
+    teacher = SimpleNamespace(name="t", sha256=T, lineage=[], parent_sha256=None)
+    student = SimpleNamespace(name="s", sha256=S, lineage=[{"stage": "teacher", "sha256": T}], parent_sha256=None)
+    views = {"none": 1, "flip": 2}  # a whole frame: 12 ms of detector and overlay + 1.4 ms per classified view
+    acc = {("s", "none"): (0.68, 0.66), ("s", "flip"): (0.69, 0.67), ("t", "none"): (0.70, 0.68),
+           ("t", "flip"): (0.71, 0.69)}
+    y_true = np.arange(20) % 7
+    # the first k faces wrong; the student agrees with its teacher under each mode, the modes differ by 2 faces:
+    # paired across modes the difference would be 0.1, under the same mode it is 0 (and the drop check passes)
+    wrong = {("s", "none"): 3, ("s", "flip"): 1, ("t", "none"): 3, ("t", "flip"): 1}
+    calls = []
+
+    def fake_latency(art, profile, data_dir, work, mode):
+        calls.append(("latency", art.name, mode))
+        r = record(name=art.name, sha256=art.sha256, tta=mode, stage="teacher" if art is teacher else "int8",
+                   kind="torch" if art is teacher else "onnx",  # the teacher fails the runtime check: never chosen
+                   latency__face__p95_ms=1.0 * views[mode], latency__frame__p95_ms=0.8 * views[mode] * 8,
+                   latency__pipeline__total__p95_ms=12.0 + 1.4 * profile.frame.faces * views[mode])
+        return replace(r, accuracy=None, preds=None)
+
+    def fake_accuracy(rec, art, profile, data_dir, work):
+        calls.append(("accuracy", art.name, rec.tta))
+        point, low = acc[art.name, rec.tta]
+        y_pred = y_true.copy()
+        y_pred[:wrong[art.name, rec.tta]] = (y_true[:wrong[art.name, rec.tta]] + 1) % 7
+        path = tmp_path / f"{art.name}-{rec.tta}.npz"
+        np.savez(path, keys=np.array([f"k{i}" for i in range(20)]), y_true=y_true, y_pred=y_pred)
+        a = record(accuracy__accuracy=point, accuracy__ci98_low=low).accuracy
+        return replace(rec, accuracy=a, preds=str(path))
+
+    monkeypatch.setattr(meas, "measure_latency", fake_latency)
+    monkeypatch.setattr(meas, "add_accuracy", fake_accuracy)
+    for prof, want in ((TIAGO, "flip"), (crowd, "none")):
+        calls.clear()
+        rep = run.profile_artifacts([student, teacher], prof, tmp_path / "data", tmp_path / prof.name,
+                                    tta="flip,none")
+        assert [c[0] for c in calls] == ["latency"] * 4 + ["accuracy"] * 4  # every timing before any scoring
+        assert [(r.name, r.tta) for r in rep.artifacts] == [("t", "flip"), ("t", "none"), ("s", "flip"),
+                                                            ("s", "none")]
+        assert rep.tta == "flip,none"
+        by = {(r.name, r.tta): r for r in rep.artifacts}
+        for mode in ("flip", "none"):  # paired with the teacher under the same mode, face by face
+            pr = by["s", mode].vs_teacher
+            assert pr.sha256 == T and pr.n == 20 and pr.diff == 0 and pr.a_only == pr.b_only == 0
+        assert rep.release_candidate.name == "s" and rep.release_candidate.tta == want
+        assert by["s", "flip"].passed == (want == "flip") and by["s", "none"].passed
+        if want == "none":
+            assert [c.check.split(" (")[0] for c in by["s", "flip"].verdict.violations] == ["whole frame at 30 Hz"]
+        again = ProfileReport.from_dict(json.loads((tmp_path / prof.name / "profile.json").read_text()), "report")
+        chosen = release.choose(again)
+        assert (chosen.name, chosen.tta) == ("s", want)
+        assert release.choose(again, "s@none").tta == "none"
+        with pytest.raises(release.ReleaseError, match="NAME@MODE"):
+            release.choose(again, "s")
+        md = markdown(again, {})
+        assert "| `s` @ none | int8 |" in md and f"TTA {want}" in md
+    with pytest.raises(release.ReleaseError, match="did not pass"):
+        release.choose(again, "s@flip")
+    with pytest.raises(ValueError, match="'flop' is not a test-time augmentation"):
+        run.parse_tta("flip,flop")
+    assert run.parse_tta("none, flip,none") == ("none", "flip")
