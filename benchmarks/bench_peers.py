@@ -377,11 +377,17 @@ def main(argv: list[str] | None = None) -> int:
     lat: dict[str, dict[str, Any]] = {}
     lat_host_end = None
     if not args.no_latency:
+        from ferry.hostinfo import CpuClock
+        from profiles.gate import OTHERS_WARN
+
+        clock = CpuClock(cpus)
         lat = measure_latency(peer, ferry_runner, profile, args.runs or m.runs, args.rounds)
-        lat_host_end = host_info(cores)
-        if host["loadavg_1m"] > cores or lat_host_end["loadavg_1m"] > cores:
-            log.warning("latency: load average %.2f → %.2f on %d pinned cores: other processes shared them, the "
-                        "timings are inflated", host["loadavg_1m"], lat_host_end["loadavg_1m"], cores)
+        others = clock.others()
+        lat_host_end = {**host_info(cores), **({} if others is None else {"other_cpus": round(others, 2)})}
+        if others is not None and others > OTHERS_WARN * len(cpus):
+            log.warning("latency: other processes used %.2f of the %d pinned cores (load average %.2f → %.2f): "
+                        "the timings are inflated, rerun on an idle host", others, len(cpus), host["loadavg_1m"],
+                        lat_host_end["loadavg_1m"])
 
     # ------------------------------------------------------------------ the record
     faces = profile.latency.faces_per_frame

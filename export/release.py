@@ -36,22 +36,18 @@ class ReleaseError(ValueError):
     """Nothing can be released from this report (names the report and what to do)."""
 
 
-def _label(r: Measurement, multi: bool) -> str:
-    return f"{r.name}@{r.tta}" if multi else r.name
-
-
 def choose(report: ProfileReport, which: str | None = None) -> Measurement:
     """The record to release: the report's ``release_candidate`` or, with ``which`` (a name or sha256 prefix, with
     ``@MODE`` to pick one TTA mode of a report that measured several: ``NAME@none``), that passing record."""
     recs = report.artifacts
-    multi = len({r.tta for r in recs}) > 1
+    multi = report.several_tta
     if which:
         key, _, mode = which.partition("@")
         hits = [r for r in recs if (r.name == key or r.sha256.startswith(key)) and (not mode or r.tta == mode)]
         if len(hits) != 1:
             raise ReleaseError(f"--artifact {which!r} matches {len(hits)} measured records; "
                                + ("give NAME@MODE; " if multi and len(hits) > 1 else "")
-                               + f"records: {[_label(r, multi) for r in recs]}")
+                               + f"records: {[report.label(r) for r in recs]}")
         if not hits[0].passed:
             raise ReleaseError(f"{which}: did not pass the gate: {hits[0].verdict.summary()}")
         return hits[0]
@@ -59,7 +55,7 @@ def choose(report: ProfileReport, which: str | None = None) -> Measurement:
     # reads that choice, and still refuses it unless its record says it passed
     passing = [r for r in recs if r.passed]
     if not passing:
-        lines = [f"{_label(r, multi)}: {r.verdict.summary()}" for r in recs]
+        lines = [f"{report.label(r)}: {r.verdict.summary()}" for r in recs]
         raise ReleaseError("no artifact passed profile {!r}; nothing to release:\n  ".format(report.profile["name"])
                            + "\n  ".join(lines))
     rc = report.release_candidate

@@ -37,6 +37,50 @@ def isa(flags: Iterable[str] | None = None) -> list[str]:
     return [f for f in ISA_FLAGS if f in have]
 
 
+def cpu_busy_s(cpus: Iterable[int] | None = None, stat: str | None = None) -> float | None:
+    """Seconds ``cpus`` (default: all) have been busy since boot, per ``/proc/stat`` (or its text ``stat``): user +
+    nice + system + irq + softirq; idle, iowait and steal excluded. None where ``/proc/stat`` is missing (not Linux)."""
+    want = None if cpus is None else {f"cpu{c}" for c in cpus}
+    if stat is None:
+        try:
+            stat = Path("/proc/stat").read_text()
+        except OSError:
+            return None
+    ticks = 0
+    for line in stat.splitlines():
+        name, *vals = line.split() or [""]
+        if (name == "cpu") if want is None else (name in want):
+            user, nice, system, _idle, _iowait, irq, softirq = (int(v) for v in vals[:7])
+            ticks += user + nice + system + irq + softirq
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+class CpuClock:
+    """How much of some CPUs *other* processes used while this one measured: busy seconds of those CPUs minus this
+    process's own CPU seconds (all its threads), over the wall time. Unlike the 1-minute load average, which lags
+    and counts the measurement's own threads (a latency run on 2 cores raises it towards 2 by itself), this is the
+    competition a timing suffered, in CPUs."""
+
+    def __init__(self, cpus: Iterable[int] | None = None):
+        self.cpus = None if cpus is None else sorted(cpus)
+        self._start = self._now()
+
+    def _now(self) -> tuple[float, float | None, float]:
+        """(wall s, busy s of :attr:`cpus`, this process's CPU s)."""
+        import time
+
+        t = os.times()
+        return time.perf_counter(), cpu_busy_s(self.cpus), t.user + t.system
+
+    def others(self) -> float | None:
+        """CPUs' worth of other processes' work on :attr:`cpus` since this clock started (≥ 0); None where the
+        busy time is unreadable or no time passed."""
+        (w0, b0, o0), (w1, b1, o1) = self._start, self._now()
+        if b0 is None or b1 is None or w1 <= w0:
+            return None
+        return max(0.0, (b1 - b0 - (o1 - o0)) / (w1 - w0))
+
+
 def bf16_pays(flags: Iterable[str] | None = None) -> bool:
     """Whether torch's bf16 autocast beats fp32 on this CPU: only with AMX-BF16 tiles (BENCHMARKS.md, "Training
     throughput": 2.4-2.7x faster there; slower on AVX2 and on AVX-512-BF16 without AMX)."""

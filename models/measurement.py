@@ -150,7 +150,9 @@ class ModelIO(_Record):
 
 @dataclass(frozen=True)
 class Host(_Record):
-    """The measuring host (``profiles.measure.host_info``); ``pinned``: the CPUs a measurement ran on."""
+    """The measuring host (``profiles.measure.host_info``); ``pinned``: the CPUs a measurement ran on;
+    ``other_cpus``: CPUs' worth of other processes' work on them during it (``ferry.hostinfo.CpuClock``; None in
+    reports written before it was measured, which have only the 1-minute load average, read at the end)."""
     cpu: str
     isa: list[str]
     machine: str
@@ -159,8 +161,9 @@ class Host(_Record):
     loadavg_1m: float
     cores_requested: int | None = None
     pinned: list[int] | None = None
+    other_cpus: float | None = None
 
-    OMIT_NONE = ("cores_requested", "pinned")
+    OMIT_NONE = ("cores_requested", "pinned", "other_cpus")
 
 
 @dataclass(frozen=True)
@@ -453,6 +456,17 @@ class ProfileReport(_Record):
     release_candidate: ReleaseCandidate | None
 
     NOUN = "a profile report"
+
+    @property
+    def several_tta(self) -> bool:
+        """The run measured several TTA modes (``--tta flip,none``): each (artifact, mode) is its own record, and a
+        record is named with its mode."""
+        return len({r.tta for r in self.artifacts}) > 1
+
+    def label(self, r: Measurement, sep: str = "@") -> str:
+        """``r``'s name, with ``{sep}{mode}`` when the run measured several modes (``export.release --artifact``
+        takes the ``NAME@MODE`` form)."""
+        return f"{r.name}{sep}{r.tta}" if self.several_tta else r.name
 
     @classmethod
     def _parse(cls, d: Any, path: str, problems: list[str]) -> ProfileReport | None:

@@ -9,6 +9,7 @@ gradients are averaged by DistributedDataParallel; rank 0 evaluates and writes.
 
 from __future__ import annotations
 
+import atexit
 import json
 import logging
 import math
@@ -165,9 +166,17 @@ def _world() -> int:
 
 
 def init_distributed(device: torch.device | None = None) -> None:
-    """Join the process group when launched by torchrun: nccl when training on GPUs, gloo on CPUs."""
+    """Join the process group when launched by torchrun: nccl when training on GPUs, gloo on CPUs. The group is
+    destroyed when the process exits: left to the interpreter's teardown, a gloo rank could abort after its work
+    was done ("terminate called without an active exception", exit -6), failing a finished run."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device is not None and device.type == "cuda" else "gloo")
+        atexit.register(_leave_group)
+
+
+def _leave_group() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def to_input(pixels: torch.Tensor, pre: Preprocess) -> torch.Tensor:

@@ -42,6 +42,7 @@ def _drop_check(label: str, pair: Paired | None, limit: float | None, level: int
 
 
 ACCURACY_CHECKS = ("accuracy", "recall ", "paired drop vs ")  # the checks that measure faces, not the machine
+OTHERS_WARN = 0.1  # warn when other processes took more than this share of the pinned cores during a latency run
 
 
 def gate(rec: Measurement, profile: RobotProfile, teacher: Paired | None = None, parent: Paired | None = None, *,
@@ -146,10 +147,15 @@ def gate(rec: Measurement, profile: RobotProfile, teacher: Paired | None = None,
         if len(pinned) < profile.cpu.cores:
             warnings.append(f"measured on {len(pinned)} core(s), the profile has {profile.cpu.cores}: "
                             f"latency is pessimistic")
-        load = host.loadavg_1m
-        if load > 0.5 * len(pinned or [1]):
-            warnings.append(f"host load average {load} on {len(pinned)} pinned core(s) during the latency run: "
-                            f"other work competed; latency is pessimistic, rerun on an idle host")
+        cores = len(pinned or [1])
+        if host.other_cpus is not None:  # measured: other processes' CPU time on the pinned cores during the run
+            if host.other_cpus > OTHERS_WARN * cores:
+                warnings.append(f"other processes used {host.other_cpus:.2f} of the {cores} pinned core(s) during "
+                                f"the latency run: latency is pessimistic, rerun on an idle host")
+        elif host.loadavg_1m > 0.5 * cores:  # a report from before other_cpus: the 1-minute load average, which
+            # also counts the run's own threads
+            warnings.append(f"host load average {host.loadavg_1m} on {len(pinned)} pinned core(s) during the "
+                            f"latency run: other work competed; latency is pessimistic, rerun on an idle host")
     if embedded:
         faces = [c for c in checks if c.check.startswith(ACCURACY_CHECKS)]
         checks = [c for c in checks if c not in faces]

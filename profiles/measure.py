@@ -386,8 +386,11 @@ def _worker_main(kind: str, spec_path: str, out_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text())
     used = pin_cores(spec["cores"])  # before onnxruntime/torch start their thread pools
     os.environ["OMP_NUM_THREADS"] = str(spec["cores"])
+    clock = hostinfo.CpuClock(used)
     result = (_latency_worker if kind == "latency" else _accuracy_worker)(spec)
-    result["host"] = {**host_info(spec["cores"]), "pinned": used}
+    others = clock.others()
+    result["host"] = {**host_info(spec["cores"]), "pinned": used,
+                      **({} if others is None else {"other_cpus": round(others, 2)})}
     Path(out_path).write_text(json.dumps(result))
     return 0
 

@@ -133,13 +133,9 @@ def _si(n: Any) -> str:
     return f"{n:.0f}"
 
 
-def _multi_tta(report: ProfileReport) -> bool:
-    return len({r.tta for r in report.artifacts}) > 1
-
-
 def _shown(report: ProfileReport, r: Measurement) -> str:
     """A record's name in the tables; with the TTA mode when the run measured several (each mode is a record)."""
-    return f"`{r.name}`" + (f" @ {r.tta}" if _multi_tta(report) else "")
+    return f"`{r.name}`" + (f" @ {r.tta}" if report.several_tta else "")
 
 
 def table(report: ProfileReport, peers: dict[str, Any] | None = None,
@@ -161,7 +157,7 @@ def table(report: ProfileReport, peers: dict[str, Any] | None = None,
         ci, nci = (a.ci(level), a.normal_ci(level)) if a else (None, None)
         verdict = "**pass**" if v.passed else f"fail ({len(v.violations)})"
         rows.append("| " + " | ".join([
-            f"{_shown(report, r)}", r.stage, _f(a and a.accuracy, ".4f"),
+            _shown(report, r), r.stage, _f(a and a.accuracy, ".4f"),
             f"[{_f(ci[0], '.4f')}, {_f(ci[1], '.4f')}]" if a else "—",
             f"[{_f(nci[0], '.4f')}, {_f(nci[1], '.4f')}]" if a else "—",
             (f"{t.diff:+.4f} [{t.ci(level)[0]:+.4f}, {t.ci(level)[1]:+.4f}], p={t.mcnemar_p:.2g}") if t
@@ -251,10 +247,10 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
     ]
     rc = report.release_candidate
     lines += [f"Release candidate (highest CI lower bound, then smallest, then fastest): "
-              f"`{rc.name}` ({rc.sha256[:12]})" + (f", TTA {rc.tta}" if rc.tta and _multi_tta(report) else "")
+              f"`{rc.name}` ({rc.sha256[:12]})" + (f", TTA {rc.tta}" if rc.tta and report.several_tta else "")
               if rc else "Release candidate: none — no artifact passes.", ""]
     lines += ["## Latency detail", "", "| Model | face runs | face p95 95% CI ms | model-only p95 ms | frame runs | "
-              "load s | host load (1 min) |", "|---|---|---|---|---|---|---|"]
+              "load s | other processes' CPUs / load avg (1 min) |", "|---|---|---|---|---|---|---|"]
     for r in report.artifacts:
         L = r.latency
         if L is None:
@@ -262,7 +258,8 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
             continue
         mo = L.face_model_only
         lines.append(f"| {_shown(report, r)} | {L.face.runs} | [{L.face.p95_ci95_low_ms:.2f}, {L.face.p95_ci95_high_ms:.2f}] "
-                     f"| {_f(mo and mo.p95_ms, '.2f')} | {L.frame.runs} | {L.load_s:.2f} | {L.host.loadavg_1m} |")
+                     f"| {_f(mo and mo.p95_ms, '.2f')} | {L.frame.runs} | {L.load_s:.2f} | "
+                     f"{_f(L.host.other_cpus, '.2f')} / {L.host.loadavg_1m} |")
     fs = p.get("frame") or {}
     if fs.get("rate_hz"):
         w, h = fs["size"]
@@ -378,8 +375,7 @@ def _scatter(report: ProfileReport, xkey: str, xlabel: str, path: Path, log_x: b
                     fmt="*" if r.pareto else "o", ms=13 if r.pareto else 7, capsize=4,
                     color="tab:green" if r.passed else "tab:red", ecolor="0.3", zorder=3)
         mark(str(i), x, a.accuracy, "black")
-        tta = f" @{r.tta}" if _multi_tta(report) else ""
-        lines.append((f"{i:>2} {_short(r.name + tta)} ({r.stage}) {a.accuracy * 100:.2f} %, {x:.3g}"
+        lines.append((f"{i:>2} {_short(report.label(r, ' @'))} ({r.stage}) {a.accuracy * 100:.2f} %, {x:.3g}"
                       f"{' ★' if r.pareto else ''}", "black"))
     first = True
     for j, r in enumerate(_peer_rows(peers), 1):  # measured here: CI error bars, blue squares
@@ -463,8 +459,7 @@ def confusion_plot(report: ProfileReport, path: Path) -> None:
                       fontsize=7)
         ax.set_xlabel("predicted", fontsize=8)
         ax.set_ylabel("true (n)", fontsize=8)
-        tta = f" @ {r.tta}" if _multi_tta(report) else ""
-        ax.set_title(f"{r.name}{tta} ({r.stage})\nacc {r.accuracy.accuracy:.4f}", fontsize=8)
+        ax.set_title(f"{report.label(r, ' @ ')} ({r.stage})\nacc {r.accuracy.accuracy:.4f}", fontsize=8)
     fig.suptitle("Confusion matrices (counts; colour = row-normalised recall)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)

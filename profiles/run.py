@@ -213,8 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         for p in paths.values():
             shutil.copyfile(p, pub / p.name)
         log.info("profile: published %s to %s", ", ".join(p.name for p in paths.values()), pub)
-    multi = len(modes) > 1
-    passed = [r.name + (f"@{r.tta}" if multi else "") for r in report.artifacts if r.passed]
+    passed = [report.label(r) for r in report.artifacts if r.passed]
     log.info("profile: %d/%d artifacts pass %s; report %s", len(passed), len(report.artifacts), profile.name,
              paths["markdown"])
     rc = report.release_candidate

@@ -136,6 +136,32 @@ def test_isa_is_one_ordered_list():
         assert flag in hostinfo.ISA_FLAGS
 
 
+def test_cpu_busy_counts_the_named_cpus_busy_columns():
+    stat = ("cpu  900 10 300 5000 40 5 5 7 0 0\n"   # user nice system idle iowait irq softirq steal guest guest_nice
+            "cpu0 400 0 100 2500 20 2 3 3 0 0\n"
+            "cpu1 500 10 200 2500 20 3 2 4 0 0\n"
+            "intr 12345\n\nctxt 99\n")
+    hz = os.sysconf("SC_CLK_TCK")
+    assert hostinfo.cpu_busy_s(stat=stat) == pytest.approx(1220 / hz)  # idle, iowait and steal are not busy
+    assert hostinfo.cpu_busy_s([1], stat=stat) == pytest.approx(715 / hz)
+    assert hostinfo.cpu_busy_s([0, 1], stat=stat) == pytest.approx(1220 / hz)
+    assert hostinfo.cpu_busy_s([7], stat=stat) == 0
+    real = hostinfo.cpu_busy_s()
+    assert real is None or real > 0  # this host's /proc/stat, where there is one
+
+
+def test_cpu_clock_counts_other_processes_not_its_own(monkeypatch):
+    """3 busy CPU-seconds over 2 s of wall time, 1 of them this process's own: others used 1 CPU; its own work
+    alone reads 0 (the load average would read it as load); unreadable busy time is None, not 0."""
+    samples = iter([(10.0, 100.0, 5.0), (12.0, 103.0, 6.0)])
+    monkeypatch.setattr(hostinfo.CpuClock, "_now", lambda self: next(samples))
+    assert hostinfo.CpuClock([0, 1]).others() == pytest.approx(1.0)
+    samples = iter([(10.0, 100.0, 5.0), (12.0, 103.0, 8.0)])  # all of it ours
+    assert hostinfo.CpuClock([0, 1]).others() == 0.0
+    samples = iter([(10.0, None, 5.0), (12.0, None, 8.0)])
+    assert hostinfo.CpuClock().others() is None
+
+
 def test_hardware_record():
     import torch
 

@@ -121,6 +121,11 @@ def test_host_warnings_and_isa_limit():
         **{**TIAGO.measure.__dict__, "host_isa_must_match": True})})
     v = gate.gate(r, strict, None, None)
     assert not v.passed and [c.check for c in v.violations] == ["host ISA"]
+    # measured competition decides over the load average (which counts the run's own threads)
+    idle = record(latency__host__pinned=[0, 1], latency__host__loadavg_1m=2.1, latency__host__other_cpus=0.03)
+    assert not any("load" in w or "other processes" in w for w in gate.gate(idle, TIAGO, None, None).warnings)
+    busy = record(latency__host__pinned=[0, 1], latency__host__loadavg_1m=0.2, latency__host__other_cpus=0.9)
+    assert any("other processes used 0.90 of the 2 pinned" in w for w in gate.gate(busy, TIAGO, None, None).warnings)
 
 
 def test_ranking_and_pareto():
@@ -154,6 +159,7 @@ def test_profile_run_end_to_end(profiled, chain):
     assert q["latency"]["runtime"]["intra_op_num_threads"] == 2
     assert q["latency"]["face"]["runs"] >= 40 and q["latency"]["frame"]["faces"] == 4
     assert q["latency"]["host"]["cpu"] and "isa" in q["latency"]["host"]
+    assert 0 <= q["latency"]["host"]["other_cpus"] <= 2  # measured on the pinned cores, own threads excluded
     assert q["rss_peak_mb"] > q["latency"]["rss_baseline_mb"] > 10
     pl = q["latency"]["pipeline"]  # the runtime's whole frame: YuNet + 4 faces + tracking + overlay
     assert pl["faces"] == 4 and pl["total"]["runs"] == 20 and pl["size"] == [640, 480]
@@ -317,6 +323,10 @@ def test_several_tta_modes_are_records_the_gate_chooses_among(tmp_path, monkeypa
             release.choose(again, "s")
         md = markdown(again, {})
         assert "| `s` @ none | int8 |" in md and f"TTA {want}" in md
+        assert again.several_tta and [again.label(r) for r in again.artifacts] == ["t@flip", "t@none", "s@flip",
+                                                                                    "s@none"]
+    one = replace(again, artifacts=[r for r in again.artifacts if r.tta == "none"])
+    assert not one.several_tta and [one.label(r) for r in one.artifacts] == ["t", "s"]  # one mode: bare names
     with pytest.raises(release.ReleaseError, match="did not pass"):
         release.choose(again, "s@flip")
     with pytest.raises(ValueError, match="'flop' is not a test-time augmentation"):
