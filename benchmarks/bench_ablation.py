@@ -240,12 +240,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report-only", action="store_true", help="score what has finished, train nothing")
     ap.add_argument("--save-state", action="store_true",
                     help="copy each trial's resume state and best checkpoint to models/reference/ablation (commit "
-                         "them at a session's end), train nothing")
+                         "them at a session's end), train nothing; with --report-only, then score and report")
     args = ap.parse_args(argv)
     if args.save_state:
         for name in args.trials:
             save_state(name, args.out_root)
-        return 0
+        if not args.report_only:
+            return 0
     if not args.report_only:
         for name in args.trials:
             rc = run_trial(name, args.out_root, args.set)

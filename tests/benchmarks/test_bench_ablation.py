@@ -53,3 +53,18 @@ def test_scored_predictions_are_reused_only_for_the_same_checkpoint_and_labels(t
     assert set(got) == set(ab.TTAS) and np.array_equal(got["flip"], (y + 1) % 7)
     assert ab._cached_preds(path, "b" * 64, y) == {}  # another checkpoint
     assert ab._cached_preds(path, "a" * 64, (y + 1) % 7) == {}  # other test labels
+
+
+def test_save_state_with_report_only_saves_then_reports(tmp_path, monkeypatch):
+    """``--save-state --report-only`` (a session's end) does both; ``--save-state`` alone trains and scores nothing."""
+    calls = []
+    monkeypatch.setattr(ab, "save_state", lambda name, root: calls.append(("save", name)))
+    monkeypatch.setattr(ab, "run_trial", lambda *a: calls.append(("train",)) or 0)
+    monkeypatch.setattr(ab, "score", lambda root, names: calls.append(("score", tuple(names))) or {})
+    monkeypatch.setattr(ab, "write_report", lambda rows, path, host: path.write_text("report\n"))
+    report = tmp_path / "ablation.md"
+    assert ab.main(["--trials", "mixup", "cutmix", "--save-state", "--report", str(report)]) == 0
+    assert calls == [("save", "mixup"), ("save", "cutmix")] and not report.exists()
+    calls.clear()
+    assert ab.main(["--trials", "mixup", "cutmix", "--save-state", "--report-only", "--report", str(report)]) == 0
+    assert calls == [("save", "mixup"), ("save", "cutmix"), ("score", ("mixup", "cutmix"))] and report.exists()
