@@ -1,9 +1,10 @@
 """The emotion classifier: one ONNX Runtime CPU session, all faces (and all their TTA views) of a frame in one batch.
 
 Threads are set explicitly (``intra_op_num_threads``, default 2 = the Tiago++ budget; one inter-op thread,
-sequential execution) so the classifier never oversubscribes the robot's cores. Outputs are returned as
-probabilities: softmax is applied when the bundle says the model emits logits. A model exported with a fixed batch
-of 1 is run face by face.
+sequential execution) so the classifier never oversubscribes the robot's cores, and its idle workers stop spinning
+when a run returns (``spin="run"``), so they do not take the cores from the face detector between frames.
+Outputs are returned as probabilities: softmax is applied when the bundle says the model emits logits. A model
+exported with a fixed batch of 1 is run face by face.
 
 :meth:`Classifier.classify` is the contract end to end: resized faces (N, h, w) -> ``tta.views`` -> normalise ->
 one ``session.run`` over every view -> ``tta.merge`` (mean over the views) -> softmax when the model emits logits.
@@ -44,13 +45,20 @@ def softmax(x: np.ndarray) -> np.ndarray:
     return (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
+# What ONNX Runtime's idle intra-op workers do (session config entries): "on" spin between and after runs (its
+# default); "run" spin while a run lasts and stop when it returns, so the detector and the overlay have the cores
+# (the runtime's default: on 2 AVX2 cores the whole frame's p95 0.81-0.94x of "on", the classifier's own time
+# unchanged; BENCHMARKS.md, "ONNX Runtime's idle workers"); "off" never spin (every parallel section wakes sleeping
+# workers: up to 1.4x the face p95). benchmarks/bench_ort_threads.py measures them.
+SPIN_OPTIONS = {"on": (), "run": (("session.force_spinning_stop", "1"),),
+                "off": (("session.intra_op.allow_spinning", "0"),)}
 MAX_MODEL_BYTES = 512 << 20  # the robot allows ~150 MB of model files in all
 
 
 class Classifier:
     def __init__(self, model_path: str, labels: Sequence[str], output_kind: str = "logits", threads: int = 2,
                  input_name: Optional[str] = None, output_name: Optional[str] = None, preprocess: Any = None,
-                 tta: str = "none") -> None:
+                 tta: str = "none", spin: str = "run") -> None:
         import onnxruntime as ort  # imported here so that importing ferry_robot stays cheap
 
         if output_kind not in ("logits", "probabilities"):
@@ -61,6 +69,8 @@ class Classifier:
             tta_mod.check_mode(tta)
         except tta_mod.TTAError as e:
             raise ClassifierError(str(e))
+        if spin not in SPIN_OPTIONS:
+            raise ClassifierError("spin must be one of {}, got {!r}".format(list(SPIN_OPTIONS), spin))
         if not os.path.isfile(str(model_path)):
             raise ClassifierError("model file {} does not exist".format(model_path))
         so = ort.SessionOptions()
@@ -69,6 +79,8 @@ class Classifier:
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        for key, value in SPIN_OPTIONS[spin]:
+            so.add_session_config_entry(key, value)
         size = os.path.getsize(str(model_path))
         if size > MAX_MODEL_BYTES:
             raise ClassifierError("{}: {} bytes, more than the robot's model budget allows (limit {})".format(
@@ -115,6 +127,7 @@ class Classifier:
         self.labels = tuple(labels)
         self.output_kind = output_kind
         self.threads = int(threads)
+        self.spin = spin
         self.preprocess = preprocess
         self.tta = tta
 

@@ -371,11 +371,12 @@ class Verdict(_Record):
 # ---------------------------------------------------------------------------------------------------------- record
 @dataclass(frozen=True, kw_only=True)
 class Measurement(_Record):
-    """Every figure of one artifact against a robot profile (:func:`profiles.measure.measure`), then its paired
+    """Every figure of one artifact against a robot profile (:mod:`profiles.measure`), then its paired
     comparisons and verdict (``profiles.run``) and whether it is on the Pareto frontier (``profiles.report``).
 
     A failed measurement (``error`` set, :func:`profiles.measure.failed_record`) has no latency (written ``{}``) and
-    its JSON leaves out the measured-only keys (tta, counts_source, labels, measure_wall_s)."""
+    its JSON leaves out the measured-only keys (counts_source, labels, measure_wall_s, and tta when it is "none",
+    so a run over several modes still says which mode failed)."""
     name: str
     stage: str
     kind: str  # "onnx" | "torch"; a failed record: the file's suffix
@@ -417,7 +418,8 @@ class Measurement(_Record):
             d["latency"] = {}
         if self.error is not None:
             for key in self.MEASURED_ONLY:
-                del d[key]
+                if key != "tta" or self.tta == "none":
+                    del d[key]
         return d
 
     @classmethod

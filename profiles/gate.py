@@ -47,7 +47,7 @@ OTHERS_WARN = 0.1  # warn when other processes took more than this share of the 
 
 def gate(rec: Measurement, profile: RobotProfile, teacher: Paired | None = None, parent: Paired | None = None, *,
          teacher_expected: bool = False, parent_expected: bool = False, embedded: bool = False) -> Verdict:
-    """Verdict for one measurement (from :func:`profiles.measure.measure`).
+    """Verdict for one measurement (from :func:`profiles.measure.measure_latency` and ``add_accuracy``).
 
     ``teacher``/``parent`` compare it with its teacher/parent as the reference;
     ``*_expected`` says the lineage has one, so a missing comparison is a violation rather than not applicable.

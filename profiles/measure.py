@@ -1,6 +1,7 @@
 """Measurements of one artifact against a robot profile, each in a fresh subprocess pinned to the profile's cores.
 
-``measure(art, profile, data_dir, work_dir)`` returns a :class:`models.measurement.Measurement`: file size,
+``measure_latency(art, profile, data_dir, work_dir, tta)`` then ``add_accuracy(rec, ...)`` make one
+:class:`models.measurement.Measurement` (``profiles.run`` times every artifact before it scores any): file size,
 params/MACs, latency at batch 1 and batch N (median/p95/p99 after warm-up, with the host's CPU model, ISA flags and
 load beside it), peak RSS, and accuracy on the test split (Wilson + normal CIs at z95/z98, macro-F1, per-class
 recall with CIs, confusion matrix). Per-item predictions are saved beside (``work_dir/<sha>.preds.npz``, keyed by image key) so
@@ -275,6 +276,7 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
     from ferry_robot.preprocess import Preprocess
 
     cores = spec["cores"]
+    threads, spin = int(spec.get("threads") or cores), spec.get("spin")
     pre = Preprocess.from_dict(spec["preprocessing"])
     rng = np.random.default_rng(0)
     side = spec["crop_size"]
@@ -288,15 +290,15 @@ def _latency_worker(spec: dict[str, Any]) -> dict[str, Any]:
 
         rss_base = _rss_mb()
         t0 = time.perf_counter()
-        clf = Classifier(spec["path"], spec["labels"], spec.get("output_kind", "logits"), threads=cores,
-                         preprocess=pre, tta=mode)
+        clf = Classifier(spec["path"], spec["labels"], spec.get("output_kind", "logits"), threads=threads,
+                         preprocess=pre, tta=mode, **({} if spin is None else {"spin": spin}))
         load_s = time.perf_counter() - t0
 
         def run(batch):  # the robot's classifier: resize, TTA views, one session call, merge, softmax
             return clf.classify(np.stack([pre.resize(c) for c in batch]))
 
-        runtime = {"onnxruntime": ort.__version__, "intra_op_num_threads": cores,
-                   "providers": clf.session.get_providers()}
+        runtime = {"onnxruntime": ort.__version__, "intra_op_num_threads": threads,
+                   "providers": clf.session.get_providers(), "spin": clf.spin}
     else:
         import torch
 
@@ -425,12 +427,16 @@ def _timeout(profile) -> float:
 
 
 def measure_latency(art, profile, data_dir: str | Path | None, work_dir: str | Path,
-                    tta: str = "none") -> Measurement:
+                    tta: str = "none", *, threads: int | None = None, spin: str | None = None) -> Measurement:
     """The machine's figures of one artifact (size, counts, latency, whole frame, RSS) under ``tta``, without
     accuracy: :func:`add_accuracy` completes the record. ``data_dir`` only supplies the whole frame's faces.
+    ``threads`` (ONNX Runtime's intra-op threads; None = the profile's cores) and ``spin`` (what its idle workers
+    do, ``ferry_robot.classifier.SPIN_OPTIONS``; None = the classifier's default) are the classifier's session
+    options (``benchmarks/bench_ort_threads.py`` compares them); the process is pinned to the profile's cores.
 
-    ``profiles.run`` times every artifact before it scores any: an accuracy pass (a torch teacher at full load
-    for minutes) leaves the host's load average high, and a latency run right after it reads as a busy host."""
+    ``profiles.run`` times every artifact before it scores any, so no timing follows minutes of full-load scoring
+    (a torch teacher's) in the same run. Competing load during a timing is measured, not inferred: the worker
+    records the pinned cores' busy time spent by other processes (``latency.host.other_cpus``)."""
     work_dir = Path(work_dir)
     path = Path(art.path)
     kind = kind_of(path)
@@ -449,7 +455,7 @@ def measure_latency(art, profile, data_dir: str | Path | None, work_dir: str | P
         raise MeasureError(f"{path}: cannot read the model ({type(e).__name__}: {e})") from e
     m = profile.measure
     base = {"path": str(path), "kind": kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing,
-            "tta": tta}
+            "tta": tta, **({} if threads is None else {"threads": int(threads)}), **({} if spin is None else {"spin": spin})}
     labels = list(art.labels)
     output_kind = io.output_kind if io is not None else "logits"
     t0 = time.perf_counter()
@@ -495,17 +501,6 @@ def log_measurement(rec: Measurement) -> None:
              if acc else "", lat.host.cpu, ",".join(lat.host.isa))
 
 
-def measure(art, profile, data_dir: str | Path | None, work_dir: str | Path, tta: str = "none") -> Measurement:
-    """Every figure of one artifact (an :class:`models.artifact.Artifact`) against ``profile``, run as the robot
-    would run it under test-time augmentation ``tta`` (``ferry_robot.tta``: accuracy and latency both): latency
-    first, then accuracy when ``data_dir`` is given."""
-    rec = measure_latency(art, profile, data_dir, work_dir, tta)
-    if data_dir is not None:
-        rec = add_accuracy(rec, art, profile, data_dir, work_dir)
-    log_measurement(rec)
-    return rec
-
-
 def _parse(cls: type[R], d: dict[str, Any], where: str) -> R:
     """A worker's output as its typed record; one that does not fit the schema is a MeasureError."""
     try:
@@ -533,8 +528,9 @@ def _summarise_latency(raw: dict[str, Any], timings_path: Path, where: str) -> L
     return _parse(Latency, raw, where)
 
 
-def failed_record(art, error: str) -> Measurement:
-    """The record of an artifact whose measurement failed: it fails the gate with the error as a violation."""
+def failed_record(art, error: str, tta: str = "none") -> Measurement:
+    """The record of an artifact whose measurement under ``tta`` failed: it fails the gate with the error as a
+    violation."""
     path = Path(art.path)
     try:
         size = file_size(path)
@@ -544,7 +540,7 @@ def failed_record(art, error: str) -> Measurement:
     return Measurement(name=art.name, stage=art.stage, kind=path.suffix.lstrip("."), path=str(path),
                        sha256=art.sha256, parent_sha256=art.parent_sha256, lineage=art.lineage,
                        preprocessing=art.preprocessing, size=size, params=art.metrics.get("params"),
-                       macs=art.metrics.get("macs"), rss_peak_mb=None, error=error)
+                       macs=art.metrics.get("macs"), rss_peak_mb=None, error=error, tta=tta)
 
 
 def load_preds(path: str | Path) -> dict[str, np.ndarray]:

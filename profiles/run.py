@@ -104,7 +104,7 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
             measured[art.sha256, mode] = meas.measure_latency(art, profile, data_dir, work, mode)
         except meas.MeasureError as e:  # one broken artifact must not hide the others' figures
             log.error("profile: %s (tta %s): %s", art.name, mode, e)
-            measured[art.sha256, mode] = dataclasses.replace(meas.failed_record(art, str(e)), tta=mode)
+            measured[art.sha256, mode] = meas.failed_record(art, str(e), mode)
     if data_dir is not None:
         for art, mode in tqdm(jobs, desc="profile: accuracy", unit="run", file=sys.stderr):
             r = measured[art.sha256, mode]
@@ -114,7 +114,7 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
                 measured[art.sha256, mode] = meas.add_accuracy(r, art, profile, data_dir, work)
             except meas.MeasureError as e:
                 log.error("profile: %s (tta %s): %s", art.name, mode, e)
-                measured[art.sha256, mode] = dataclasses.replace(meas.failed_record(art, str(e)), tta=mode)
+                measured[art.sha256, mode] = meas.failed_record(art, str(e), mode)
     for r in measured.values():
         if r.error is None:
             meas.log_measurement(r)

@@ -128,6 +128,33 @@ def test_bundle_without_detector_uses_the_vendored_yunet() -> None:
     assert pipe.detector.name == "yunet" and pipe.detector.sha256 == pipe.detector.cfg.yunet_sha256
 
 
+def test_spin_modes_set_their_session_options_and_change_no_score() -> None:
+    """``spin`` ("on": ONNX Runtime's default; "run": workers stop spinning when a run returns; "off": they never
+    spin) is a session option only: the same faces get the same probabilities; an unknown mode is refused."""
+    b = load_bundle(TINY_BUNDLE)
+
+    def clf(spin):
+        return Classifier(str(b.model_path), b.labels, b.output_kind, threads=2, preprocess=b.preprocess, spin=spin)
+
+    def entry(c, key):  # onnxruntime raises for a key never set
+        try:
+            return c.session.get_session_options().get_session_config_entry(key)
+        except Exception:
+            return None
+
+    on, run, off = clf("on"), clf("run"), clf("off")
+    stop, allow = "session.force_spinning_stop", "session.intra_op.allow_spinning"
+    assert (entry(on, stop), entry(on, allow)) == (None, None) and on.spin == "on"
+    assert (entry(run, stop), entry(run, allow)) == ("1", None) and run.spin == "run"
+    assert (entry(off, stop), entry(off, allow)) == (None, "0") and off.spin == "off"
+    faces = np.random.default_rng(0).integers(0, 256, (5,) + tuple(b.preprocess.size), dtype=np.uint8)
+    want = on.classify(faces)
+    np.testing.assert_array_equal(run.classify(faces), want)
+    np.testing.assert_array_equal(off.classify(faces), want)
+    with pytest.raises(ClassifierError, match=r"spin must be one of \['on', 'run', 'off'\], got False"):
+        clf(False)
+
+
 # ---------------------------------------------------------------------- the manifest against the model
 MISMATCHES = [
     (lambda m: m.update(labels=LABELS[:6], output={"name": "logits", "kind": "logits"}), "7 scores per face, the "

@@ -57,6 +57,21 @@ def test_a_failed_measurement_keeps_its_layout(tmp_path):
     assert back.verdict.summary() == v.summary() and back.latency is None
 
 
+def test_a_failed_measurement_under_another_mode_keeps_the_mode(tmp_path):
+    """A run over several TTA modes writes one record per (artifact, mode): a failed flip record must read back as
+    flip, not as the default "none" (two failed records of one file would otherwise look alike)."""
+    from profiles.measure import failed_record
+
+    f = tmp_path / "broken.onnx"
+    f.write_bytes(b"not an onnx graph")
+    art = Artifact.create(name="broken", stage="int8", path=f, config={}, preprocessing={"size": [48, 48]})
+    flip = failed_record(art, "broken.onnx: cannot read the model", "flip")
+    d = flip.to_dict()
+    assert d["tta"] == "flip" and "labels" not in d and "measure_wall_s" not in d
+    assert Measurement.from_dict(json.loads(json.dumps(d))).tta == "flip"
+    assert "tta" not in failed_record(art, "broken.onnx: cannot read the model").to_dict()
+
+
 def test_a_malformed_record_names_the_file_and_every_bad_field():
     d = _report_json()
     rec = d["artifacts"][1]

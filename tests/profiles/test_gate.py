@@ -224,6 +224,24 @@ def test_broken_artifact_fails_alone(tmp_path, chain, fer_dir):
 
 
 @pytest.mark.slow
+def test_the_latency_worker_runs_the_session_options_it_is_given(tmp_path, chain):
+    """``measure_latency(threads=, spin=)`` reaches the worker's classifier (what bench_ort_threads compares) and
+    the record says which options ran; the default is the profile's cores and the classifier's own spin mode."""
+    from ferry_robot.classifier import Classifier
+    from profiles import measure as meas
+    from profiles.profile import load_profile
+
+    prof = load_profile(write_profile(tmp_path / "p.toml"))
+    default = meas.measure_latency(chain["int8"], prof, None, tmp_path / "a")
+    calm = meas.measure_latency(chain["int8"], prof, None, tmp_path / "b", threads=1, spin="off")
+    assert default.latency.runtime["intra_op_num_threads"] == prof.cpu.cores
+    assert default.latency.runtime["spin"] == Classifier.__init__.__defaults__[-1]  # the runtime's own default
+    assert calm.latency.runtime["intra_op_num_threads"] == 1 and calm.latency.runtime["spin"] == "off"
+    assert calm.latency.host.pinned == default.latency.host.pinned  # pinned to the profile's cores either way
+    assert calm.latency.face.runs >= prof.measure.min_runs
+
+
+@pytest.mark.slow
 def test_profile_under_flip_tta_measures_what_the_robot_runs(tmp_path, chain, fer_dir):
     """--tta flip: accuracy is the flip-averaged prediction (as models.predict computes it), the record and the
     released manifest say so, and the robot's reader gets the same mode."""
