@@ -216,13 +216,16 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
     p = report.profile
     level = p["accuracy"]["ci_level"]
     host = report.host
+    spins = sorted({str(r.latency.runtime["spin"]) for r in report.artifacts
+                    if r.latency is not None and "spin" in r.latency.runtime})  # ONNX Runtime's idle workers
+    spin = f", idle workers spin `{'/'.join(spins)}`" if spins else ""
     lines = [
         f"# Profile `{p['name']}` — {report.created}",
         "",
         f"Command: `{report.command}`  ",
         f"Data: `{report.data}` (test split: PublicTest, the `test/` images with that file prefix)  ",
         f"Host: {host.cpu}, ISA {', '.join(host.isa) or '-'}, {host.cpu_count} CPUs; measurements pinned to "
-        f"{p['cpu']['cores']} core(s) with `intra_op_num_threads={p['cpu']['cores']}`  ",
+        f"{p['cpu']['cores']} core(s) with `intra_op_num_threads={p['cpu']['cores']}`{spin}  ",
         f"Target: {p['cpu']['model']}; ISA assumed {p['cpu']['isa_required']}, absent {p['cpu']['isa_absent']}; "
         f"verify on the robot with `{p['cpu']['verify']}`",
         "",

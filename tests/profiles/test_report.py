@@ -117,6 +117,21 @@ def test_report_without_peers_still_lists_the_quoted_rows(tmp_path):
     assert "Peers: none given" in md
 
 
+def test_the_host_line_says_what_the_classifiers_idle_workers_did(tmp_path):
+    """Records measured since the runtime chose a spin mode carry it (latency.runtime.spin) and the report's host
+    line names it; older records (no key) leave the line as it was."""
+    old = rep.write_report(fake_report(), tmp_path / "old")["markdown"].read_text()
+    host = next(line for line in old.splitlines() if line.startswith("Host:"))
+    assert "intra_op_num_threads=2" in host and "spin" not in host
+    r = fake_report()
+    a = r.artifacts[0]
+    a = type(a).from_dict({**a.to_dict(), "latency": {**a.latency.to_dict(),
+                                                     "runtime": {**a.latency.runtime, "spin": "run"}}})
+    md = rep.write_report(type(r).from_dict({**r.to_dict(), "artifacts": [a.to_dict()]}), tmp_path / "new")
+    host = next(line for line in md["markdown"].read_text().splitlines() if line.startswith("Host:"))
+    assert host.rstrip().endswith("`intra_op_num_threads=2`, idle workers spin `run`")
+
+
 def test_subset_and_data_mismatch_are_said(tmp_path):
     peers = fake_peers(subset=True)
     peers["data_hash"] = "e" * 64
