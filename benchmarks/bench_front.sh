@@ -2,17 +2,22 @@
 # The accuracy / latency / size / MACs front of every committed student and teacher, as the robot runs them
 # (flip TTA), on this host: each reference checkpoint -> ONNX fp32 -> int8 (AVX2 u8s8), then one profile over all
 # of them (same process, side by side). Run it alone on the machine; on an AVX2-only host it is the robot's ISA.
-#   FER2013_DIR=../shared/data/fer2013 bash benchmarks/bench_front.sh [OUT=reports/front]
+#   FER2013_DIR=../shared/data/fer2013 [TTA=flip,none] bash benchmarks/bench_front.sh [OUT=reports/front]
+# TTA: the modes every artifact is measured under (default flip, as the robot runs the release; "flip,none" gives
+# each artifact both points of the front, about twice the time); the profile goes to OUT/profile_<modes>.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${1:-reports/front}
+TTA=${TTA:-flip}
 A=$OUT/artifacts
 : "${FER2013_DIR:?set FER2013_DIR to the FER2013 folder}"
 mkdir -p "$A"
 lscpu | grep -E 'Model name' | tee "$OUT/host.txt"
 grep -o -w -E 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_int8' /proc/cpuinfo | sort -u | tr '\n' ' ' | tee -a "$OUT/host.txt"; echo
 CKPTS=(
+  fer_vgg_w48.fer2013.pruned30.ens3kd.context.pruned25  # the fast artifact: the context student pruned 25 % more
+  fer_vgg_w48.fer2013.pruned30.ens3kd.context  # ensemble-distilled with frame context (release of 2026-12-18)
   fer_vgg_w48.fer2013.pruned30.ens3kd.framed   # ensemble-distilled, robot-framed fine-tune
   fer_vgg_w48.fer2013.pruned30.ens3kd          # ensemble-distilled (release of 2026-12-17 06:05)
   fer_vgg_w48.fer2013.pruned30                 # w48-distilled pruned (release before it)
@@ -31,4 +36,4 @@ for c in "${CKPTS[@]}"; do
   ARTS+=("$A/$c.onnx" "$A/$c.int8.onnx")
 done
 $PY -m profiles.run "${ARTS[@]}" models/reference/fer_vgg_w48.fer2013.safetensors --search models/reference \
-  --data "$FER2013_DIR" --tta flip --out "$OUT/profile_flip"
+  --data "$FER2013_DIR" --tta "$TTA" --out "$OUT/profile_${TTA//,/_}"
