@@ -137,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     for art in arts:
         for v in variants:
             pooled = {k: np.concatenate(x) for k, x in samples[(art.name, v)].items()}
-            row = {"model": art.name, "variant": v, **VARIANTS[v], "other_cpus_max": max(others.get((art.name, v), [0]))}
+            row = {"model": art.name, "variant": v, **VARIANTS[v],
+                   "other_cpus_max": max(others.get((art.name, v), [0]))}
             for label, key in SERIES:
                 x = pooled.get(key, np.zeros(0))
                 row[key] = {"n": int(len(x)), "p50_ms": _pct(x, 50), "p95_ms": _pct(x, 95)}
@@ -150,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     out = {"format": "ferry.ort_threads/1", "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
            "command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),
            "host": {"cpu": cpu, "isa": isa(flags), "cpus": os.cpu_count()}, "profile": prof.name,
-           "tta": a.tta, "faces": prof.frame.faces, "detector": prof.frame.detector, "detect_width": prof.frame.detect_width,
+           "tta": a.tta, "faces": prof.frame.faces, "detector": prof.frame.detector,
+           "detect_width": prof.frame.detect_width,
            "rounds": a.rounds, "runs": a.runs, "frames": a.frames, "rows": table, "per_round": rounds}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.with_suffix(".json").write_text(json.dumps(out, indent=1) + "\n")
@@ -173,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
             if c.get("ratio_p50_vs_2") is not None:
                 txt += f" ({c['ratio_p50_vs_2']:.2f}× / {c['ratio_p95_vs_2']:.2f}×)"
             cells.append(txt)
-        lines.append(f"| `{row['model']}` | {row['variant']} | " + " | ".join(cells) + f" | {row['other_cpus_max']:.2f} |")
+        lines.append(f"| `{row['model']}` | {row['variant']} | " + " | ".join(cells)
+                     + f" | {row['other_cpus_max']:.2f} |")
     md = "\n".join(lines) + "\n"
     a.out.with_suffix(".md").write_text(md)
     print(md)

@@ -455,7 +455,8 @@ def measure_latency(art, profile, data_dir: str | Path | None, work_dir: str | P
         raise MeasureError(f"{path}: cannot read the model ({type(e).__name__}: {e})") from e
     m = profile.measure
     base = {"path": str(path), "kind": kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing,
-            "tta": tta, **({} if threads is None else {"threads": int(threads)}), **({} if spin is None else {"spin": spin})}
+            "tta": tta, **({} if threads is None else {"threads": int(threads)}),
+            **({} if spin is None else {"spin": spin})}
     labels = list(art.labels)
     output_kind = io.output_kind if io is not None else "logits"
     t0 = time.perf_counter()
