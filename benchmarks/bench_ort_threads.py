@@ -48,8 +48,19 @@ SERIES = (("face", "face"), ("batch", "frame"), ("model only", "model_only"), ("
           ("frame: detect", "pipeline_detect"), ("frame: classify", "pipeline_classify"))
 
 
-def _pct(x: np.ndarray, q: float) -> float:
-    return float(np.percentile(x, q)) if len(x) else float("nan")
+def p50_p95(x: np.ndarray) -> tuple[float, float]:
+    """Median and p95 (ms) of one series, as the profile computes them (``ferry.stats.latency_summary``)."""
+    from ferry.stats import latency_summary
+
+    s = latency_summary(x)
+    return s["median_ms"], s["p95_ms"]
+
+
+def ratio_to(rounds: list[dict[str, dict[str, float]]], cell: str, base: str, stat: str) -> float:
+    """Median over the rounds of ``cell``'s ``stat`` divided by ``base``'s in the same round (each round runs every
+    variant back to back, so the ratio cancels the host's drift between rounds); NaN where a round lacks either."""
+    rs = [r[cell].get(stat, np.nan) / r[base].get(stat, np.nan) for r in rounds if cell in r and base in r]
+    return float(np.nanmedian(rs)) if rs and not np.all(np.isnan(rs)) else float("nan")
 
 
 def artifact_of(path: Path):
@@ -95,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:
         ap.error(f"--variants: unknown {bad}; choose from {list(VARIANTS)}")
+    if a.runs < 20 or a.frames < 20:
+        ap.error(f"--runs {a.runs} / --frames {a.frames}: a p95 needs at least 20 timings per round")
     if a.data is not None and not Path(a.data).is_dir():
         ap.error(f"--data {a.data}: not a folder (the FER2013 folder with test/, or leave it out for noise crops)")
     arts = []
@@ -130,8 +143,10 @@ def main(argv: list[str] | None = None) -> int:
                 others.setdefault((art.name, v), []).append(rec.latency.host.other_cpus)
             while len(rounds) <= r:
                 rounds.append({})
-            rounds[r][f"{art.name}|{v}"] = {key: float(np.median(x)) for key, x in got.items() if len(x)}
-            rounds[r][f"{art.name}|{v}"].update({f"{key}_p95": _pct(x, 95) for key, x in got.items() if len(x)})
+            cell = rounds[r][f"{art.name}|{v}"] = {}
+            for key, x in got.items():
+                if len(x):
+                    cell[key], cell[f"{key}_p95"] = p50_p95(x)
     cpu, flags = cpu_model_and_flags()
     table = []
     for art in arts:
@@ -141,12 +156,15 @@ def main(argv: list[str] | None = None) -> int:
                    "other_cpus_max": max(others.get((art.name, v), [0]))}
             for label, key in SERIES:
                 x = pooled.get(key, np.zeros(0))
-                row[key] = {"n": int(len(x)), "p50_ms": _pct(x, 50), "p95_ms": _pct(x, 95)}
+                if not len(x):
+                    row[key] = {"n": 0, "p50_ms": float("nan"), "p95_ms": float("nan")}
+                    continue
+                p50, p95 = p50_p95(x)
+                row[key] = {"n": int(len(x)), "p50_ms": p50, "p95_ms": p95}
                 if v != "2" and "2" in variants:
-                    rs = [rounds[r][f"{art.name}|{v}"].get(q, np.nan) / rounds[r][f"{art.name}|2"].get(q, np.nan)
-                          for r in range(a.rounds) for q in (key, f"{key}_p95")]
-                    row[key]["ratio_p50_vs_2"] = float(np.nanmedian(rs[0::2])) if len(x) else None
-                    row[key]["ratio_p95_vs_2"] = float(np.nanmedian(rs[1::2])) if len(x) else None
+                    cell, base = f"{art.name}|{v}", f"{art.name}|2"
+                    row[key]["ratio_p50_vs_2"] = ratio_to(rounds, cell, base, key)
+                    row[key]["ratio_p95_vs_2"] = ratio_to(rounds, cell, base, f"{key}_p95")
             table.append(row)
     out = {"format": "ferry.ort_threads/1", "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
            "command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),

@@ -52,13 +52,14 @@ def softmax(x: np.ndarray) -> np.ndarray:
 # workers: up to 1.4x the face p95). benchmarks/bench_ort_threads.py measures them.
 SPIN_OPTIONS = {"on": (), "run": (("session.force_spinning_stop", "1"),),
                 "off": (("session.intra_op.allow_spinning", "0"),)}
+DEFAULT_SPIN = "run"
 MAX_MODEL_BYTES = 512 << 20  # the robot allows ~150 MB of model files in all
 
 
 class Classifier:
     def __init__(self, model_path: str, labels: Sequence[str], output_kind: str = "logits", threads: int = 2,
                  input_name: Optional[str] = None, output_name: Optional[str] = None, preprocess: Any = None,
-                 tta: str = "none", spin: str = "run") -> None:
+                 tta: str = "none", spin: str = DEFAULT_SPIN) -> None:
         import onnxruntime as ort  # imported here so that importing ferry_robot stays cheap
 
         if output_kind not in ("logits", "probabilities"):

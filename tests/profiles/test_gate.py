@@ -227,7 +227,7 @@ def test_broken_artifact_fails_alone(tmp_path, chain, fer_dir):
 def test_the_latency_worker_runs_the_session_options_it_is_given(tmp_path, chain):
     """``measure_latency(threads=, spin=)`` reaches the worker's classifier (what bench_ort_threads compares) and
     the record says which options ran; the default is the profile's cores and the classifier's own spin mode."""
-    from ferry_robot.classifier import Classifier
+    from ferry_robot.classifier import DEFAULT_SPIN
     from profiles import measure as meas
     from profiles.profile import load_profile
 
@@ -235,7 +235,7 @@ def test_the_latency_worker_runs_the_session_options_it_is_given(tmp_path, chain
     default = meas.measure_latency(chain["int8"], prof, None, tmp_path / "a")
     calm = meas.measure_latency(chain["int8"], prof, None, tmp_path / "b", threads=1, spin="off")
     assert default.latency.runtime["intra_op_num_threads"] == prof.cpu.cores
-    assert default.latency.runtime["spin"] == Classifier.__init__.__defaults__[-1]  # the runtime's own default
+    assert default.latency.runtime["spin"] == DEFAULT_SPIN  # the runtime's own default
     assert calm.latency.runtime["intra_op_num_threads"] == 1 and calm.latency.runtime["spin"] == "off"
     assert calm.latency.host.pinned == default.latency.host.pinned  # pinned to the profile's cores either way
     assert calm.latency.face.runs >= prof.measure.min_runs
