@@ -6,15 +6,17 @@ The cache is keyed on the **source faces** (FER2013's 48 x 48 crops, before any 
 ``augment.sample_params(n, aug, epoch_generator(seed + 7919, e))``, each member resizes the source faces to its
 own size, applies the rows and runs its TTA views (``ferry_robot.tta``; view logits merged by their mean). So every
 student size, every pruning recovery and every ensemble weighting reads the same files. Each member's logits are
-stored on their own (``members/<key>/epoch_NNNN.safetensors``, with the rows that made them); the ensemble's
+stored on their own (``members/<key>/epoch_NNNN.safetensors``: the logits alone, with the sha256 of the rows that
+made them, which are recomputed from the seed; 0.7 MB per member-epoch of FER2013, small enough to commit, so a
+fresh machine need not rerun the teachers: ``models/reference/logits`` holds the release chain's); the ensemble's
 signal is combined when read:
 
 - ``merge = "prob"``: the log of the weighted mean of the members' softmax probabilities (the ensemble card's own
   rule, what evaluation scores);
 - ``merge = "logit"``: the weighted mean of the members' logits.
 
-A cached epoch is built once (resumable per epoch and member) and verified when read: its augmentation rows must
-equal the recomputed ones, its logits must be finite and of the right shape, and its content hash must match; a
+A cached epoch is built once (resumable per epoch and member) and verified when read: the hash of its augmentation
+rows must equal the recomputed rows', its logits must be finite and of the right shape, and its content hash must match; a
 file that fails is recomputed. Under ``torchrun --nproc_per_node N`` the ranks shard the faces of each epoch and
 rank 0 joins the shards, so a user with a large backbone builds the cache on more cores or machines.
 
@@ -54,7 +56,7 @@ log = logging.getLogger(__name__)
 TEACHER_TTA = tta_mod.MODES  # views the teacher logits are averaged over on each augmented face
 MERGES = ("prob", "logit")
 RUNNERS = ("torch", "onnx")
-FORMAT = "ferry.teacher_logits/2"
+FORMAT = "ferry.teacher_logits/3"  # /2 stored the rows themselves (2.4 MB a file); /3 their hash
 SEED_OFFSET = 7919  # the cache's augmentation stream: (loop.seed + SEED_OFFSET, epoch)
 
 
@@ -225,6 +227,10 @@ def _params(n: int, aug: augment.AugConfig, seed: int, epoch: int) -> torch.Tens
     return augment.sample_params(n, aug, augment.epoch_generator(seed + SEED_OFFSET, epoch))
 
 
+def _rows_hash(params: torch.Tensor) -> str:
+    return hashlib.sha256(params.contiguous().numpy().tobytes()).hexdigest()
+
+
 def _content_hash(params: torch.Tensor, logits: torch.Tensor) -> str:
     h = hashlib.sha256(params.contiguous().numpy().tobytes())
     h.update(logits.contiguous().numpy().tobytes())
@@ -278,12 +284,12 @@ class MemberLogits:
         try:
             with safe_open(str(f), framework="pt") as fh:
                 meta = fh.metadata() or {}
-                stored, logits = fh.get_tensor("params"), fh.get_tensor("logits")
-            if stored.shape != params.shape or not torch.equal(stored, params):
+                logits = fh.get_tensor("logits")
+            if meta.get("params_sha256") != _rows_hash(params):
                 why = "its augmentation rows are not this epoch's"
             elif logits.ndim != 2 or len(logits) != self.meta["n"] or not bool(torch.isfinite(logits).all()):
                 why = f"its logits have shape {tuple(logits.shape)} or are not finite"
-            elif meta.get("sha256") != _content_hash(stored, logits):
+            elif meta.get("sha256") != _content_hash(params, logits):
                 why = "its content hash does not match"
         except Exception as e:  # a truncated or foreign file
             why = f"unreadable ({type(e).__name__}: {e})"
@@ -295,8 +301,8 @@ class MemberLogits:
 
     def _write(self, path: Path, params: torch.Tensor, logits: torch.Tensor) -> None:
         with atomic_path(path) as tmp:
-            save_file({"params": params.contiguous(), "logits": logits.contiguous()}, str(tmp),
-                      metadata={"sha256": _content_hash(params, logits)})
+            save_file({"logits": logits.contiguous()}, str(tmp),
+                      metadata={"params_sha256": _rows_hash(params), "sha256": _content_hash(params, logits)})
 
     def compute(self, epoch: int, run: _Runner, source: np.ndarray, params: torch.Tensor) -> None:
         """Build this epoch's file; under torchrun every rank computes a contiguous shard and rank 0 joins them."""

@@ -126,18 +126,28 @@ def test_ensemble_signal_merges_weighted_logits_or_probabilities(tmp_path: Path)
 
 
 def test_tampered_or_foreign_cache_files_are_recomputed_not_trusted(tmp_path: Path) -> None:
+    from safetensors import safe_open
     from safetensors.torch import save_file
+
+    from optimize import kd
 
     t = _teacher(tmp_path)
     x = _images(8)
     built = _cache([t], x, tmp_path / "c")
     good = built.logits(0).clone()
     f = Path(built.roots[0]) / "epoch_0000.safetensors"
-    save_file({"params": built.params(0), "logits": torch.zeros(8, 7)}, str(f), metadata={"sha256": "0" * 64})
-    with pytest.raises(CacheMismatch, match="rerun"):  # a reader that finds the file tampered refuses it
-        LogitCache(TeacherSignal.of([t]), built.members, 8, augment.AugConfig(), 0, 1).logits(0)
-    assert not f.exists()  # the rejected file is gone, so the next build recomputes it
-    torch.testing.assert_close(_cache([t], x, tmp_path / "c").logits(0), good)
+    with safe_open(str(f), framework="pt") as fh:  # the file holds the logits alone, with its rows' hash
+        assert list(fh.keys()) == ["logits"] and fh.metadata()["params_sha256"] == kd._rows_hash(built.params(0))
+    rows = kd._rows_hash(built.params(0))
+    other_rows = kd._rows_hash(built.params(0) + 1)
+    for tampered in ({"params_sha256": rows, "sha256": "0" * 64},  # logits changed under the content hash
+                     {"params_sha256": other_rows, "sha256": kd._content_hash(built.params(0), good)}):  # other rows
+        save_file({"logits": good if tampered["params_sha256"] == other_rows else torch.zeros(8, 7)}, str(f),
+                  metadata=tampered)
+        with pytest.raises(CacheMismatch, match="rerun"):  # a reader that finds the file tampered refuses it
+            LogitCache(TeacherSignal.of([t]), built.members, 8, augment.AugConfig(), 0, 1).logits(0)
+        assert not f.exists()  # the rejected file is gone, so the next build recomputes it
+        torch.testing.assert_close(_cache([t], x, tmp_path / "c").logits(0), good)
     f.write_bytes(b"not a safetensors file")
     torch.testing.assert_close(_cache([t], x, tmp_path / "c").logits(0), good)
 
