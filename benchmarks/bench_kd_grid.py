@@ -7,8 +7,9 @@ python benchmarks/bench_kd_grid.py --recipe recipes/fer2013_ens.toml --data ../s
 Every trial is the recipe's distill stage with ``distill.<key>=<value>`` overrides, ``distill.loop.epochs`` set to
 ``--epochs``, the ``--set`` overrides every trial shares, and its own out_dir, so trials resume where a killed run
 stopped and read the teacher cache the recipe built (the cache is keyed on the source faces and the augmentation,
-never on merge, T or alpha). The grid is full factorial; each trial is reported (also the ones that lose) with its validation accuracy (the choice), its best
-epoch, its cost, and PublicTest accuracy for information only. Run it with the 2 cores to itself.
+never on merge, T or alpha). The grid is full factorial; each trial is reported (also the ones that lose) with its
+validation accuracy (the choice), its best epoch, its cost, and PublicTest accuracy for information only. Run it with
+the 2 cores to itself.
 """
 
 from __future__ import annotations

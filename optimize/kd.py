@@ -17,8 +17,8 @@ signal is combined when read:
 
 A cached epoch is built once (resumable per epoch and member) and verified when read: the hash of its augmentation
 rows must equal the recomputed rows', its logits must be finite and of the right shape, and its content hash must
-match; a file that fails is recomputed. Under ``torchrun --nproc_per_node N`` the ranks shard the faces of each epoch and
-rank 0 joins the shards, so a user with a large backbone builds the cache on more cores or machines.
+match; a file that fails is recomputed. Under ``torchrun --nproc_per_node N`` the ranks shard the faces of each epoch
+and rank 0 joins the shards, so a user with a large backbone builds the cache on more cores or machines.
 
 Runners: ``torch`` (fp32, or bf16 autocast with ``bf16=True``: fastest on AMX-BF16 hosts) or ``onnx`` (each member
 exported to fp32 ONNX and run by ONNX Runtime: 1.6-2x torch fp32 on CPUs without bf16 units, same logits to
