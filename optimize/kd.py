@@ -275,8 +275,9 @@ class MemberLogits:
     def _shard(self, epoch: int, rank: int, world: int) -> Path:
         return self.root / f"epoch_{epoch:04d}.shard{rank}of{world}.safetensors"
 
-    def read(self, epoch: int, params: torch.Tensor) -> torch.Tensor | None:
-        """The epoch's logits, or None when the file is missing or fails verification (it is then removed)."""
+    def read(self, epoch: int, params: torch.Tensor, remove: bool = True) -> torch.Tensor | None:
+        """The epoch's logits, or None when the file is missing or fails verification (it is then removed, unless
+        ``remove`` is False: a check that must leave the files as it found them)."""
         f = self.file(epoch)
         if not f.is_file():
             return None
@@ -294,8 +295,9 @@ class MemberLogits:
         except Exception as e:  # a truncated or foreign file
             why = f"unreadable ({type(e).__name__}: {e})"
         if why:
-            log.warning("kd: cached teacher logits %s rejected (%s); recomputing", f, why)
-            f.unlink(missing_ok=True)
+            log.warning("kd: cached teacher logits %s rejected (%s)%s", f, why, "; recomputing" if remove else "")
+            if remove:
+                f.unlink(missing_ok=True)
             return None
         return logits
 
@@ -342,10 +344,9 @@ class LogitCache:
                 "teacher": self.signal.describe(), "runner": self.members[0].meta["runner"], "roots": self.roots}
 
     @classmethod
-    def build(cls, signal: TeacherSignal, source: np.ndarray, aug: augment.AugConfig, seed: int, epochs: int,
-              cache_dir: Path, runner: str = "torch", bf16: bool = False, threads: int = 0,
-              device: str = "cpu") -> "LogitCache":
-        """Open the cache for ``signal`` on the source faces, computing the missing (member, epoch) files."""
+    def open(cls, signal: TeacherSignal, source: np.ndarray, aug: augment.AugConfig, seed: int, epochs: int,
+             cache_dir: Path, runner: str = "torch", bf16: bool = False, device: str = "cpu") -> "LogitCache":
+        """The cache for ``signal`` on the source faces as it stands on disk; nothing is computed (``missing``)."""
         if runner not in RUNNERS:
             raise TeacherError(f"cache runner must be one of {list(RUNNERS)}, got {runner!r}")
         if epochs < 1:
@@ -354,13 +355,27 @@ class LogitCache:
         members = [MemberLogits.open(cache_dir, MemberLogits.describe(m, t, src_hash, len(source), aug, seed, runner,
                                                                       bf16, device))
                    for m, t in zip(signal.members, signal.tta)]
-        cache = cls(signal, members, len(source), aug, seed, epochs)
-        pairs = [(i, e) for e in range(epochs) for i in range(len(members))]
-        rows = {e: _params(len(source), aug, seed, e) for e in range(epochs)}
-        have = torch.tensor([int(members[i].read(e, rows[e]) is not None) for i, e in pairs])  # verified, or redone
+        return cls(signal, members, len(source), aug, seed, epochs)
+
+    def missing(self, remove: bool = True) -> list[tuple[int, int]]:
+        """The (member, epoch) pairs without a verified file, epoch by epoch; files that fail are removed unless
+        ``remove`` is False."""
+        pairs = [(i, e) for e in range(self.epochs) for i in range(len(self.members))]
+        rows = {e: _params(self.n, self.aug, self.seed, e) for e in range(self.epochs)}
+        have = torch.tensor([int(self.members[i].read(e, rows[e], remove) is not None) for i, e in pairs])
         if trainer._world() > 1:  # every rank must walk the same list (each epoch ends in a barrier)
             torch.distributed.all_reduce(have, op=torch.distributed.ReduceOp.MIN)
-        todo = [p for p, h in zip(pairs, have.tolist()) if not h]
+        return [p for p, h in zip(pairs, have.tolist()) if not h]
+
+    @classmethod
+    def build(cls, signal: TeacherSignal, source: np.ndarray, aug: augment.AugConfig, seed: int, epochs: int,
+              cache_dir: Path, runner: str = "torch", bf16: bool = False, threads: int = 0,
+              device: str = "cpu") -> "LogitCache":
+        """Open the cache for ``signal`` on the source faces, computing the missing (member, epoch) files."""
+        cache = cls.open(signal, source, aug, seed, epochs, cache_dir, runner, bf16, device)
+        members = cache.members
+        todo = cache.missing()
+        rows = {e: _params(len(source), aug, seed, e) for _, e in todo}
         if todo:
             runs: dict[int, _Runner] = {}
             t0 = time.time()

@@ -355,3 +355,33 @@ def test_one_cache_serves_students_of_every_input_size(tmp_path: Path) -> None:
     assert runs[0].metrics["cache"]["roots"] == runs[1].metrics["cache"]["roots"]
     assert len(list((tmp_path / "cache").glob("members/*/epoch_*.safetensors"))) == 1
     assert runs[1].preprocessing["size"] == [64, 64]
+
+
+@pytest.mark.slow
+def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_dir: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """models/reference/logits is the context recipes' teacher cache: every committed file verifies against the
+    faces, augmentation rows and members those recipes use today, so a change to any of them fails here instead of
+    silently costing a fresh machine hours of teacher inference."""
+    from ferry.splits import prepare_source
+    from pipeline import run as pipeline
+
+    monkeypatch.chdir(REPO)
+    files = sorted((REPO / "models/reference/logits/members").glob("*/epoch_*.safetensors"))
+    assert len(files) >= 3, "the committed cache holds at least one epoch of each member"
+    names = ("fer2013_ens_context", "fer2013_ens_context_long", "fer2013_ens_context_fast")
+    recipes = [pipeline.load_recipe(REPO / "recipes" / f"{n}.toml").with_data(str(fer2013_dir)) for n in names]
+    d = recipes[1].distill
+    for r in recipes:  # one cache for the release chain: same faces, augmentation, seed, teacher, TTA and runner
+        assert r.distill.cache_dir == "models/reference/logits"
+        assert r.teacher_checkpoint == recipes[1].teacher_checkpoint
+        assert (r.distill.data, r.distill.aug, r.distill.loop.seed, r.distill.teacher_tta, r.distill.cache_runner) \
+            == (d.data, d.aug, d.loop.seed, d.teacher_tta, d.cache_runner)
+    assert recipes[2].prune.cache_dir == "models/reference/logits"
+    signal = TeacherSignal.from_card(recipes[1].teacher_checkpoint, d.teacher_tta, d.merge)
+    cache = LogitCache.open(signal, prepare_source(d.data).train_x, d.aug, d.loop.seed, d.cache_epochs,
+                            Path(d.cache_dir), d.cache_runner, d.loop.bf16)
+    assert {f.parent.name for f in files} <= {Path(r).name for r in cache.roots}  # no stale member folder
+    missing = cache.missing(remove=False)
+    assert len(signal.members) * d.cache_epochs - len(missing) == len(files)  # every committed file verifies
+    assert all((REPO / f).is_file() for f in files)  # the check removed nothing
