@@ -20,7 +20,8 @@ from ferry_robot import LABELS
 
 FORMAT = "ferry.artifact/1"
 RECORD_SUFFIX = ".artifact.json"
-STAGES = ("teacher", "student", "pruned", "onnx", "int8", "release", "pretrained")
+STAGES = ("teacher", "student", "pruned", "onnx", "int8", "release", "pretrained", "teacher_logits")
+DATA_STAGES = ("teacher_logits",)  # records of data a stage made from a model, not models: profiles skip them
 _VERSIONED = ("torch", "timm", "torch-pruning", "onnx", "onnxruntime", "numpy", "opencv-python-headless")
 
 

@@ -48,7 +48,7 @@ from ferry_robot import tta as tta_mod
 from ferry_robot.preprocess import Preprocess
 from models import checkpoint
 from models import ensemble as ensemble_card
-from models.artifact import Artifact
+from models.artifact import Artifact, record_path_for
 from optimize import augment, trainer
 
 log = logging.getLogger(__name__)
@@ -298,6 +298,7 @@ class MemberLogits:
             log.warning("kd: cached teacher logits %s rejected (%s)%s", f, why, "; recomputing" if remove else "")
             if remove:
                 f.unlink(missing_ok=True)
+                record_path_for(f).unlink(missing_ok=True)
             return None
         return logits
 
@@ -305,6 +306,12 @@ class MemberLogits:
         with atomic_path(path) as tmp:
             save_file({"logits": logits.contiguous()}, str(tmp),
                       metadata={"params_sha256": _rows_hash(params), "sha256": _content_hash(params, logits)})
+
+    def record(self, epoch: int, member: Artifact, params: torch.Tensor, wall_s: float | None = None) -> None:
+        """The epoch file's lineage record (``<file>.artifact.json``): the member that made it, the cache key."""
+        Artifact.create(name=f"{member.name}.logits.e{epoch:04d}", stage="teacher_logits", path=self.file(epoch),
+                        config={**self.meta, "epoch": epoch}, preprocessing=member.preprocessing, parent=member,
+                        metrics={"n": self.meta["n"], "rows_sha256": _rows_hash(params), "wall_s": wall_s}).save()
 
     def compute(self, epoch: int, run: _Runner, source: np.ndarray, params: torch.Tensor) -> None:
         """Build this epoch's file; under torchrun every rank computes a contiguous shard and rank 0 joins them."""
@@ -375,7 +382,11 @@ class LogitCache:
         cache = cls.open(signal, source, aug, seed, epochs, cache_dir, runner, bf16, device)
         members = cache.members
         todo = cache.missing()
-        rows = {e: _params(len(source), aug, seed, e) for _, e in todo}
+        rows = {e: _params(len(source), aug, seed, e) for e in range(epochs)}
+        if trainer._rank() == 0:  # verified files from before records were kept get theirs (wall_s unknown)
+            for i, e in sorted(set((i, e) for e in range(epochs) for i in range(len(members))) - set(todo)):
+                if not record_path_for(members[i].file(e)).is_file():
+                    members[i].record(e, signal.members[i], rows[e])
         if todo:
             runs: dict[int, _Runner] = {}
             t0 = time.time()
@@ -383,7 +394,10 @@ class LogitCache:
                 if i not in runs:
                     runs[i] = _Runner(signal.members[i], signal.tta[i], runner, bf16, Path(cache_dir) / "onnx",
                                       threads, device)
+                t1 = time.time()
                 members[i].compute(e, runs[i], source, rows[e])
+                if trainer._rank() == 0:
+                    members[i].record(e, signal.members[i], rows[e], time.time() - t1)
             log.info("kd: cached %d member-epoch(s) of teacher logits for %d faces in %.0f s (%s) -> %s", len(todo),
                      len(source), time.time() - t0, members[0].meta["runner"], Path(cache_dir) / "members")
         return cache

@@ -23,7 +23,7 @@ from pathlib import Path
 from ferry.config import ConfigError, setup_logging
 from ferry.data import resolve_data_dir
 from ferry.io import sha256_file, write_json_atomic
-from models.artifact import RECORD_SUFFIX, Artifact, ArtifactError
+from models.artifact import DATA_STAGES, RECORD_SUFFIX, Artifact, ArtifactError
 from models.measurement import Host, Measurement, Paired, ProfileReport, ReleaseCandidate
 from profiles import gate as gating
 from profiles import measure as meas
@@ -43,7 +43,7 @@ def discover(roots: list[Path]) -> list[Artifact]:
             except ArtifactError as e:
                 log.warning("profile: skipping %s", e)
                 continue
-            if art.sha256 not in seen:
+            if art.stage not in DATA_STAGES and art.sha256 not in seen:
                 seen.add(art.sha256)
                 out.append(art)
     return out

@@ -75,8 +75,10 @@ def test_cached_logits_equal_the_teachers_on_the_same_augmented_input(tmp_path: 
     # reopening finds the same files without recomputing; asking for more epochs adds only the new ones
     again = _cache([t], x, tmp_path / "c", epochs=3)
     assert again.roots == cache.roots
-    assert sorted(f.name for f in Path(cache.roots[0]).glob("epoch_*")) == [
+    assert sorted(f.name for f in Path(cache.roots[0]).glob("epoch_*.safetensors")) == [
         "epoch_0000.safetensors", "epoch_0001.safetensors", "epoch_0002.safetensors"]
+    for e in range(3):  # each file has its lineage record: the member that made it
+        assert Artifact.load(Path(cache.roots[0]) / f"epoch_{e:04d}.safetensors").parent_sha256 == t.sha256
 
 
 def test_flip_tta_cache_is_the_mean_over_the_augmented_face_and_its_mirror(tmp_path: Path) -> None:
@@ -328,8 +330,9 @@ def test_cache_sharded_over_two_processes_equals_the_single_process_cache(tmp_pa
     sharded = LogitCache.build(TeacherSignal.of([t], "flip"), np.random.default_rng(0).integers(
         0, 256, (37, 48, 48), dtype=np.uint8), augment.AugConfig(), 0, 2, tmp_path / "sharded")
     root = Path(sharded.roots[0])
-    assert sorted(f.name for f in root.iterdir()) == ["epoch_0000.safetensors", "epoch_0001.safetensors",
-                                                      "meta.json"]  # the shards were joined and removed
+    assert sorted(f.name for f in root.iterdir()) == [
+        "epoch_0000.safetensors", "epoch_0000.safetensors.artifact.json", "epoch_0001.safetensors",
+        "epoch_0001.safetensors.artifact.json", "meta.json"]  # the shards were joined and removed
     for e in (0, 1):
         torch.testing.assert_close(sharded.logits(e), single.logits(e), rtol=1e-5, atol=1e-5)
         assert torch.equal(sharded.params(e), single.params(e))
@@ -385,3 +388,8 @@ def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_di
     missing = cache.missing(remove=False)
     assert len(signal.members) * d.cache_epochs - len(missing) == len(files)  # every committed file verifies
     assert all((REPO / f).is_file() for f in files)  # the check removed nothing
+    members = {Path(r).name: m for r, m in zip(cache.roots, signal.members)}
+    for f in files:  # each file's lineage: its record names the member that made it and hashes the file
+        rec = Artifact.load(f)
+        assert rec.stage == "teacher_logits" and rec.parent_sha256 == members[f.parent.name].sha256
+        assert rec.config["epoch"] == int(f.stem.split("_")[1])
