@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# A finished recipe run through the release, in one command: profile (tiago_pp, flip; tiago_pp_crowd, flip,none),
+# a bundle, the robot-crop benchmark on the validation faces against the current release, the bundle rewritten at
+# the crop policy its validation faces chose, the release rule (benchmarks/release_rule.py: ahead on those crops,
+# within one SE on validation, through both gates; --promote moves `current` only when it holds), then what is
+# reported and never chosen on: the paired PublicTest tests and the evaluation of the bundle. Run it alone on the
+# machine (latency is measured); on an AVX2-only host the latency is the robot's ISA.
+#   FER2013_DIR=../shared/data/fer2013 RUN=artifacts/fer2013_ens_context_long \
+#     NAME=fer_vgg_w48.fer2013.pruned30.ens3kd.context60 BUNDLE=fer2013_w48p30_ens3_context60 \
+#     REF=models/reference/fer_vgg_w48.fer2013.pruned30.ens3kd.context AGAINST=docs/bench/robot_context.json \
+#     bash benchmarks/release_candidate.sh
+# TAG (default: BUNDLE without its fer2013_ prefix) names the docs/bench outputs; OUT (default reports/$TAG) the
+# profiles. PROMOTE=0 applies the rule without moving `current`. The previous bundles are kept.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+: "${FER2013_DIR:?set FER2013_DIR to the FER2013 folder}" "${RUN:?}" "${NAME:?}" "${BUNDLE:?}" "${REF:?}" \
+  "${AGAINST:?the bench_robot.py --json-out of the current release}"
+TAG=${TAG:-${BUNDLE#fer2013_}}
+OUT=${OUT:-reports/$TAG}
+B=models/release/$BUNDLE
+INT8=$RUN/int8/$NAME.int8.onnx
+STUDENT=$RUN/student/$NAME.safetensors.artifact.json
+for f in "$INT8" "$RUN/onnx/$NAME.onnx" "$STUDENT" "$REF.safetensors.artifact.json" "$AGAINST"; do
+  [ -e "$f" ] || { echo "release_candidate: $f does not exist (is the run finished? nox -s distill -- --recipe ...)" >&2; exit 2; }
+done
+PREV=$(readlink models/release/current)
+mkdir -p "$OUT"
+{ lscpu | grep -E 'Model name'; grep -o -w -E 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_int8' /proc/cpuinfo | sort -u | tr '\n' ' '; echo; date -u; } | tee "$OUT/host.txt"
+
+$PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" models/reference/fer_vgg_w48.fer2013.safetensors \
+  --search models/reference --data "$FER2013_DIR" --tta flip --out "$OUT/profile_flip"
+$PY -m profiles.run "$INT8" --no-references --data "$FER2013_DIR" --profile profiles/tiago_pp_crowd.toml \
+  --tta flip,none --out "$OUT/crowd"
+$PY -m export.release --report "$OUT/profile_flip/profile.json" --artifact "$NAME.int8" --out "$B"
+$PY benchmarks/bench_robot.py --model "$B" --skip-latency --crop-policy --crop-detector yunet --per-class 100 \
+  --select-split val --against "$AGAINST" --out "docs/bench/robot_$TAG.md" --json-out "docs/bench/robot_$TAG.json"
+read -r MARGIN SHIFT < <($PY -c "import json,sys; c=json.load(open(sys.argv[1]))['crop_policy']['against']['select']['chosen']; print(c['margin'], c['shift_y'])" "docs/bench/robot_$TAG.json")
+$PY -m export.release --report "$OUT/profile_flip/profile.json" --artifact "$NAME.int8" --out "$B" \
+  --crop-margin "$MARGIN" --crop-shift "$SHIFT"
+set +e
+$PY benchmarks/release_rule.py --bundle "$B" --robot "docs/bench/robot_$TAG.json" --val-record "$STUDENT" \
+  --val-against "$REF.safetensors.artifact.json" --gate "$OUT/profile_flip/profile.json" \
+  --gate "$OUT/crowd/profile.json" --md-out "docs/bench/release_rule_$TAG.md" \
+  --json-out "docs/bench/release_rule_$TAG.json" $([ "${PROMOTE:-1}" = 1 ] && echo --promote)
+RULE=$?
+set -e
+[ $RULE -le 1 ] || exit $RULE
+$PY benchmarks/bench_paired.py --data "$FER2013_DIR" --candidate "$B@flip" --ref "models/release/$PREV@flip" \
+  --ref models/reference/teachers3.fer2013.ensemble.json@flip --ref models/release/fer2013_w48p30@flip \
+  --json-out "docs/bench/paired_$TAG.json" --md-out "docs/bench/paired_$TAG.md"
+$PY -m profiles.evaluate "$B" --data "$FER2013_DIR" --tta auto,none | tee "$OUT/evaluate.txt"
+echo "release_candidate: rule $([ $RULE = 0 ] && echo holds || echo 'does not hold'); current -> $(readlink models/release/current)"
+exit $RULE
