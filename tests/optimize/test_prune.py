@@ -17,6 +17,7 @@ from models.artifact import Artifact
 from optimize import prune as P
 from optimize.trainer import LoopConfig
 from compress_helpers import PRE, prepared, tiny_artifact
+from ferry_robot import LABELS
 
 
 @pytest.fixture(scope="module")
@@ -121,6 +122,26 @@ def test_pruned_weights_that_do_not_fit_are_a_checkpoint_error(tmp_path, data, s
     save_file(state, str(bad), metadata={checkpoint.CARD_KEY: json.dumps(card)})
     with pytest.raises(checkpoint.CheckpointError, match="do not fit the replayed pruned fer_vgg"):
         checkpoint.load_model(bad)
+
+
+def test_a_residual_net_prunes_with_its_adds_coupled_and_replays(tmp_path, data):
+    """fer_resnet (the issue's other student family): a block's output conv and its shortcut feed one add, so
+    DepGraph prunes them together; the pruned net reloads through the replay and computes what the pruned one did."""
+    torch.manual_seed(0)
+    kw = {"widths": [16, 32], "depth": 1, "dropout": 0.0}
+    model = registry.build("fer_resnet", **kw).eval()
+    card = {"arch": "fer_resnet", "model_kwargs": kw, "num_classes": 7, "in_chans": 1, "preprocessing": PRE.to_dict(),
+            "labels": list(LABELS), "params": registry.count_params(model)}
+    path = checkpoint.save_model(tmp_path / "r.safetensors", model, card)
+    src = Artifact.create(name="r", stage="teacher", path=path, config={}, preprocessing=PRE.to_dict(), metrics={})
+    src.save()
+    art = P.prune(src, _cfg(steps=1, recovery_epochs=0), tmp_path / "out", prepared=data)
+    w = art.metrics["widths"]
+    assert w["blocks.1.conv2"] == w["blocks.1.short.0"] < 32 and w["stem.0"] == w["blocks.0.conv2"] < 16
+    assert w["head"] == 7 and art.metrics["macs"] < 0.5 * art.metrics["macs_parent"]
+    assert art.metrics["reload_max_abs_diff"] < 1e-4
+    pruned, _ = checkpoint.load_model(art.path)
+    assert checkpoint.layer_widths(pruned) == w
 
 
 def test_load_model_reads_unpruned_checkpoints(tmp_path):
