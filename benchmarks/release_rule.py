@@ -61,7 +61,7 @@ def manifest(bundle: Path) -> Dict[str, Any]:
     return _json(Path(bundle) / "manifest.json", "a release bundle's manifest (models/release/NAME)")
 
 
-def robot_check(robot: Dict[str, Any], path: str, model: str, current_model: Optional[str]) -> Check:
+def robot_check(robot: Dict[str, Any], path: str, model: str, current_model: str) -> Check:
     """(a): the candidate's paired difference at each bundle's chosen policy on the selection faces, above 0."""
     cp = robot.get("crop_policy") or {}
     against = cp.get("against") or {}
@@ -72,7 +72,7 @@ def robot_check(robot: Dict[str, Any], path: str, model: str, current_model: Opt
     if robot.get("crop_model_name") != model:
         raise RuleInputError(f"{path}: measured on {robot.get('crop_model_name')!r}, not the candidate bundle's "
                              f"model {model!r}; rerun bench_robot.py --model <the candidate bundle>")
-    if current_model is not None and against.get("model") != current_model:
+    if against.get("model") != current_model:
         raise RuleInputError(f"{path}: compared against {against.get('model')!r}, but current is {current_model!r}; "
                              "rerun with --against the current release's bench_robot JSON")
     lo, hi = chosen["delta_ci98"]
@@ -127,11 +127,14 @@ def decide(bundle: Path, robot_path: Path, val_record: Path, val_against: Path, 
     """Every condition of the rule for ``bundle`` (nothing is changed here)."""
     man = manifest(bundle)
     cur_link = Path(bundle).parent / "current"
-    current = cur_link.resolve() if cur_link.exists() else None
-    if current is not None and current == Path(bundle).resolve():
+    if not cur_link.exists():
+        raise RuleInputError(f"{cur_link}: no current release to compare with; a first release needs no rule "
+                             "(nox -s release -- --current)")
+    current = cur_link.resolve()
+    if current == Path(bundle).resolve():
         raise RuleInputError(f"{cur_link} already points at {Path(bundle).name}; the rule compares a candidate with "
                              "the release it would replace")
-    cur_model = manifest(current)["name"] if current is not None else None
+    cur_model = manifest(current)["name"]
     checks = [robot_check(_json(robot_path, "bench_robot.py --json-out of the candidate"), str(robot_path),
                           man["name"], cur_model),
               val_check(_json(val_record, "the candidate student's record"), str(val_record),

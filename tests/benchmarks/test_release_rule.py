@@ -96,6 +96,16 @@ def test_robot_figures_of_another_comparison_are_refused(world, kw, match) -> No
         _decide(world, **kw)
 
 
+def test_there_must_be_a_current_release_other_than_the_candidate(world) -> None:
+    link = world["rel"] / "current"
+    link.unlink()
+    with pytest.raises(rule.RuleInputError, match="no current release"):
+        _decide(world)
+    link.symlink_to("new")
+    with pytest.raises(rule.RuleInputError, match="already points at new"):
+        _decide(world)
+
+
 def test_an_unfinished_state_is_not_a_students_record(world) -> None:
     robot = _robot(world["tmp"] / "robot.json", "new.int8", "old.int8", 0.01)
     cand = _record(world["tmp"] / "cand.json", "new", 0.71, unfinished=True)
