@@ -16,6 +16,12 @@ mkdir -p "$A"
 lscpu | grep -E 'Model name' | tee "$OUT/host.txt"
 grep -o -w -E 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_int8' /proc/cpuinfo | sort -u | tr '\n' ' ' | tee -a "$OUT/host.txt"; echo
 CKPTS=(
+  # issue 19's students still training (recipes/fer2013_ens_context_{long,prunekd,resnet}.toml): measured once their
+  # checkpoints are committed under models/reference/, skipped (and said so) before
+  fer_vgg_w48.fer2013.pruned30.ens3kd.context60            # 60 KD epochs over 20 cached augmentations
+  fer_vgg_w48.fer2013.ens3kd.context                       # the unpruned w48 distilled (264 M MACs)
+  fer_vgg_w48.fer2013.ens3kd.context.pruned30              # ... then pruned 30 %: "prune the KD student"
+  fer_resnet_w32.fer2013.ens3kd.context.pruned40           # the ResNet family, distilled then pruned 40 %
   fer_vgg_w48.fer2013.pruned30.ens3kd.context.pruned25  # the fast artifact: the context student pruned 25 % more
   fer_vgg_w48.fer2013.pruned30.ens3kd.context  # ensemble-distilled with frame context (release of 2026-12-18)
   fer_vgg_w48.fer2013.pruned30.ens3kd.framed   # ensemble-distilled, robot-framed fine-tune
@@ -29,6 +35,9 @@ CKPTS=(
 )
 ARTS=()
 for c in "${CKPTS[@]}"; do
+  if [ ! -f "models/reference/$c.safetensors" ]; then
+    echo "bench_front: models/reference/$c.safetensors is not committed yet: not measured" >&2; continue
+  fi
   if [ ! -f "$A/$c.int8.onnx" ]; then
     $PY -m export.onnx_export --src "models/reference/$c.safetensors" --out "$A" >/dev/null
     $PY -m export.quantize --src "$A/$c.onnx.artifact.json" --out "$A" >/dev/null
