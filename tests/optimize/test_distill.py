@@ -372,7 +372,8 @@ def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_di
     monkeypatch.chdir(REPO)
     files = sorted((REPO / "models/reference/logits/members").glob("*/epoch_*.safetensors"))
     assert len(files) >= 3, "the committed cache holds at least one epoch of each member"
-    names = ("fer2013_ens_context", "fer2013_ens_context_long", "fer2013_ens_context_fast")
+    names = ("fer2013_ens_context", "fer2013_ens_context_long", "fer2013_ens_context_fast",
+             "fer2013_ens_context_prunekd", "fer2013_ens_context_resnet")  # every student of this teacher reads it
     recipes = [pipeline.load_recipe(REPO / "recipes" / f"{n}.toml").with_data(str(fer2013_dir)) for n in names]
     d = recipes[1].distill
     for r in recipes:  # one cache for the release chain: same faces, augmentation, seed, teacher, TTA and runner
@@ -380,7 +381,7 @@ def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_di
         assert r.teacher_checkpoint == recipes[1].teacher_checkpoint
         assert (r.distill.data, r.distill.aug, r.distill.loop.seed, r.distill.teacher_tta, r.distill.cache_runner) \
             == (d.data, d.aug, d.loop.seed, d.teacher_tta, d.cache_runner)
-    assert recipes[2].prune.cache_dir == "models/reference/logits"
+    assert all(r.prune.cache_dir == "models/reference/logits" for r in recipes if "prune" in r.stages)
     signal = TeacherSignal.from_card(recipes[1].teacher_checkpoint, d.teacher_tta, d.merge)
     cache = LogitCache.open(signal, prepare_source(d.data).train_x, d.aug, d.loop.seed, d.cache_epochs,
                             Path(d.cache_dir), d.cache_runner, d.loop.bf16)
