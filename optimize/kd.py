@@ -341,6 +341,13 @@ class LogitCache:
                  seed: int, epochs: int):
         self.signal, self.members, self.n, self.aug, self.seed, self.epochs = signal, members, n, aug, seed, epochs
         self._loaded: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._rows: dict[int, torch.Tensor] = {}  # augmentation rows per epoch while the cache is checked and built
+
+    def rows(self, epoch: int) -> torch.Tensor:
+        """The augmentation rows of ``epoch`` (drawn once per check-and-build, not again for every use)."""
+        if epoch not in self._rows:
+            self._rows[epoch] = _params(self.n, self.aug, self.seed, epoch)
+        return self._rows[epoch]
 
     @property
     def roots(self) -> list[str]:
@@ -368,8 +375,7 @@ class LogitCache:
         """The (member, epoch) pairs without a verified file, epoch by epoch; files that fail are removed unless
         ``remove`` is False."""
         pairs = [(i, e) for e in range(self.epochs) for i in range(len(self.members))]
-        rows = {e: _params(self.n, self.aug, self.seed, e) for e in range(self.epochs)}
-        have = torch.tensor([int(self.members[i].read(e, rows[e], remove) is not None) for i, e in pairs])
+        have = torch.tensor([int(self.members[i].read(e, self.rows(e), remove) is not None) for i, e in pairs])
         if trainer._world() > 1:  # every rank must walk the same list (each epoch ends in a barrier)
             torch.distributed.all_reduce(have, op=torch.distributed.ReduceOp.MIN)
         return [p for p, h in zip(pairs, have.tolist()) if not h]
@@ -382,11 +388,11 @@ class LogitCache:
         cache = cls.open(signal, source, aug, seed, epochs, cache_dir, runner, bf16, device)
         members = cache.members
         todo = cache.missing()
-        rows = {e: _params(len(source), aug, seed, e) for e in range(epochs)}
+        rows = cache.rows
         if trainer._rank() == 0:  # verified files from before records were kept get theirs (wall_s unknown)
             for i, e in sorted(set((i, e) for e in range(epochs) for i in range(len(members))) - set(todo)):
                 if not record_path_for(members[i].file(e)).is_file():
-                    members[i].record(e, signal.members[i], rows[e])
+                    members[i].record(e, signal.members[i], rows(e))
         if todo:
             runs: dict[int, _Runner] = {}
             t0 = time.time()
@@ -395,11 +401,12 @@ class LogitCache:
                     runs[i] = _Runner(signal.members[i], signal.tta[i], runner, bf16, Path(cache_dir) / "onnx",
                                       threads, device)
                 t1 = time.time()
-                members[i].compute(e, runs[i], source, rows[e])
+                members[i].compute(e, runs[i], source, rows(e))
                 if trainer._rank() == 0:
-                    members[i].record(e, signal.members[i], rows[e], time.time() - t1)
+                    members[i].record(e, signal.members[i], rows(e), time.time() - t1)
             log.info("kd: cached %d member-epoch(s) of teacher logits for %d faces in %.0f s (%s) -> %s", len(todo),
                      len(source), time.time() - t0, members[0].meta["runner"], Path(cache_dir) / "members")
+        cache._rows.clear()  # training reads each epoch's rows with its logits (_get)
         return cache
 
     def _get(self, epoch: int) -> tuple[torch.Tensor, torch.Tensor]:

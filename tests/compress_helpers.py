@@ -33,10 +33,12 @@ def prepared(n_train: int = 224, n_val: int = 56, n_test: int = 84, seed: int = 
                     source="synthetic", embedded=True, dropped={})
 
 
-def tiny_model(widths: tuple[int, ...] = (16, 32), depth: int = 1, steps: int = 60, seed: int = 0):
-    """A fer_vgg trained for a few Adam steps on synthetic faces, so its logits mean something."""
+def tiny_model(widths: tuple[int, ...] = (16, 32), depth: int = 1, steps: int = 60, seed: int = 0,
+               arch: str = "fer_vgg"):
+    """A fer_vgg (or ``arch``: fer_resnet takes the same widths and depth) trained for a few Adam steps on synthetic
+    faces, so its logits mean something."""
     torch.manual_seed(seed)
-    model = registry.build("fer_vgg", widths=widths, depth=depth, dropout=0.0)
+    model = registry.build(arch, widths=widths, depth=depth, dropout=0.0)
     x, y = faces(256, seed + 100)
     xt, yt = torch.from_numpy(PRE.normalize(x)), torch.from_numpy(y)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
@@ -51,9 +53,9 @@ def tiny_model(widths: tuple[int, ...] = (16, 32), depth: int = 1, steps: int = 
     return model.eval(), {"widths": list(widths), "depth": depth, "dropout": 0.0}
 
 
-def tiny_artifact(root: Path, name: str = "tiny", **kw) -> Artifact:
-    model, kwargs = tiny_model(**kw)
-    card = {"arch": "fer_vgg", "model_kwargs": kwargs, "num_classes": len(LABELS), "in_chans": 1,
+def tiny_artifact(root: Path, name: str = "tiny", arch: str = "fer_vgg", **kw) -> Artifact:
+    model, kwargs = tiny_model(arch=arch, **kw)
+    card = {"arch": arch, "model_kwargs": kwargs, "num_classes": len(LABELS), "in_chans": 1,
             "preprocessing": PRE.to_dict(), "labels": list(LABELS), "params": registry.count_params(model)}
     path = checkpoint.save_model(Path(root) / f"{name}.safetensors", model, card)
     art = Artifact.create(name=name, stage="teacher", path=path, config={"test": True},

@@ -17,7 +17,6 @@ from models.artifact import Artifact
 from optimize import prune as P
 from optimize.trainer import LoopConfig
 from compress_helpers import PRE, prepared, tiny_artifact
-from ferry_robot import LABELS
 
 
 @pytest.fixture(scope="module")
@@ -127,14 +126,7 @@ def test_pruned_weights_that_do_not_fit_are_a_checkpoint_error(tmp_path, data, s
 def test_a_residual_net_prunes_with_its_adds_coupled_and_replays(tmp_path, data):
     """fer_resnet (the issue's other student family): a block's output conv and its shortcut feed one add, so
     DepGraph prunes them together; the pruned net reloads through the replay and computes what the pruned one did."""
-    torch.manual_seed(0)
-    kw = {"widths": [16, 32], "depth": 1, "dropout": 0.0}
-    model = registry.build("fer_resnet", **kw).eval()
-    card = {"arch": "fer_resnet", "model_kwargs": kw, "num_classes": 7, "in_chans": 1, "preprocessing": PRE.to_dict(),
-            "labels": list(LABELS), "params": registry.count_params(model)}
-    path = checkpoint.save_model(tmp_path / "r.safetensors", model, card)
-    src = Artifact.create(name="r", stage="teacher", path=path, config={}, preprocessing=PRE.to_dict(), metrics={})
-    src.save()
+    src = tiny_artifact(tmp_path, "r", arch="fer_resnet", widths=(16, 32), depth=1, steps=10)
     art = P.prune(src, _cfg(steps=1, recovery_epochs=0), tmp_path / "out", prepared=data)
     w = art.metrics["widths"]
     assert w["blocks.1.conv2"] == w["blocks.1.short.0"] < 32 and w["stem.0"] == w["blocks.0.conv2"] < 16
