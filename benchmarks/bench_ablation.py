@@ -43,12 +43,7 @@ TRIALS: dict[str, tuple[str, list[str]]] = {
 }
 RECIPE = REPO / "recipes" / "teacher_ablation_w32.toml"
 COMMITTED = REPO / "models" / "reference" / "ablation"  # between sessions: resume + best, or the finished checkpoint
-STATE_FILES = ("resume.safetensors", "best.safetensors")
 TTAS = ("none", "flip", "tencrop")
-
-
-def _state_files(work: Path) -> list[Path]:
-    return [work / f for f in STATE_FILES if (work / f).is_file()] + sorted(work.glob("resume.e*.part*.safetensors"))
 
 
 def checkpoint_of(name: str, root: Path) -> Path:
@@ -66,18 +61,19 @@ def finished(name: str, out_root: Path) -> Path | None:
 
 def restore_state(name: str, out_root: Path) -> None:
     """Copy a trial's committed state into its out folder when that has none (a clean clone, a new session)."""
-    src, dst = COMMITTED / name / "work", out_root / name / "work"
-    if (dst / "resume.safetensors").exists() or not (src / "resume.safetensors").exists():
-        return
-    dst.mkdir(parents=True, exist_ok=True)
-    for f in _state_files(src):
-        shutil.copy2(f, dst / f.name)
-    print(f"trial {name}: continuing from the committed state in {src}", flush=True)
+    from optimize import state
+
+    if (COMMITTED / name / "work" / "resume.safetensors").exists():
+        if state.restore(COMMITTED / name, out_root / name):
+            print(f"trial {name}: continuing from the committed state in {COMMITTED / name / 'work'}", flush=True)
 
 
 def save_state(name: str, out_root: Path) -> None:
     """Copy a trial's current state to the committed folder (then ``git add models/reference/ablation``): a finished
-    trial's checkpoint and record (its resume state is no longer needed), else the resume state and best so far."""
+    trial's checkpoint and record (its resume state is no longer needed), else the resume state and best so far,
+    with records naming them unfinished (``optimize.state.keep``)."""
+    from optimize import state
+
     done = checkpoint_of(name, out_root)
     if done.is_file():
         keep = COMMITTED / name
@@ -88,26 +84,11 @@ def save_state(name: str, out_root: Path) -> None:
             shutil.copy2(f, keep / f.name)
         print(f"trial {name}: finished; checkpoint saved to {keep}")
         return
-    src, dst = out_root / name / "work", COMMITTED / name / "work"
-    files = _state_files(src)
-    if not files:
+    if not (out_root / name / "work" / "resume.safetensors").is_file():
         return
-    if dst.exists():
-        shutil.rmtree(dst)
-    dst.mkdir(parents=True)
-    for f in files:
-        if f.stat().st_size >= 25_000_000:
-            raise SystemExit(f"{f}: {f.stat().st_size} bytes, over what may be committed (25 MB)")
-        shutil.copy2(f, dst / f.name)
-    _records(name, dst)
-    print(f"trial {name}: state saved to {dst} ({', '.join(f.name for f in files)})")
-
-
-def _records(name: str, work: Path) -> None:
-    """An Artifact record beside each committed state file of an unfinished trial (``trainer.record_state``)."""
-    from optimize.trainer import record_state
-
-    record_state(work, f"fer_vgg_w32.ablation.{name}", "teacher", trial=name)
+    files = state.keep(out_root / name, COMMITTED / name, stage="teacher", name=f"fer_vgg_w32.ablation.{name}",
+                       trial=name)
+    print(f"trial {name}: state saved to {COMMITTED / name / 'work'} ({', '.join(f.name for f in files)})")
 
 
 def run_trial(name: str, out_root: Path, extra: list[str]) -> int:

@@ -380,12 +380,13 @@ def record_state(work: Path, name: str, stage: str, **about: Any) -> list[Path]:
 
     meta = read_resume_meta(work / "resume.safetensors")
     st, fp = meta["state"], meta["extra"].get("fingerprint", {})
-    pre = checkpoint.read_card(work / "best.safetensors")["preprocessing"]
+    best = work / "best.safetensors"  # a prune step's recovery keeps its best in memory: no file, no preprocessing
+    pre = checkpoint.read_card(best)["preprocessing"] if best.is_file() else {}
     progress = {"unfinished": True, **about, "epochs_run": st["epoch"], "best_epoch": st["best_epoch"],
                 "val_acc": st["best_acc"], "history": st["history"], "data_hash": fp.get("data"),
                 "train_wall_s": sum(h["epoch_s"] for h in st["history"]), "hardware": hardware()}
-    roles = [(work / "best.safetensors", "the best checkpoint so far (by validation)"),
-             (work / "resume.safetensors", "the resume state (model, optimizer, RNG, history) of the last epoch")]
+    roles = [(best, "the best checkpoint so far (by validation)")] if best.is_file() else []
+    roles += [(work / "resume.safetensors", "the resume state (model, optimizer, RNG, history) of the last epoch")]
     roles += [(part, "a part of the resume state") for part in sorted(work.glob("resume.e*.part*.safetensors"))]
     return [Artifact.create(name=name, stage=stage, path=f, config=fp.get("config", {}), preprocessing=pre,
                             metrics={**progress, "role": role}).save() for f, role in roles]

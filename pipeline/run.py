@@ -44,6 +44,7 @@ from optimize.distill import DistillConfig, distill
 from optimize.kd import CacheMismatch, TeacherError, TeacherSignal
 from optimize.prune import PruneConfig, PruneError, prune
 from optimize.teacher import TeacherConfig, train_teacher
+from optimize import state
 from optimize.trainer import ResumeError
 
 log = logging.getLogger(__name__)
@@ -51,8 +52,9 @@ log = logging.getLogger(__name__)
 STAGES = ("teacher", "distill", "prune", "export", "quantize")
 # what a stage raises for input it finds bad while running; anything else is a bug and keeps its traceback
 STAGE_ERRORS: tuple[type[BaseException], ...] = (
-    Busy, ResumeError, cfgio.ConfigError, DataError, ArtifactError, ensemble_card.CardError, TeacherError,
-    CacheMismatch, PruneError, CheckpointError, ParityError, FaceError, QuantizationError, FloatingPointError)
+    Busy, ResumeError, state.StateError, cfgio.ConfigError, DataError, ArtifactError, ensemble_card.CardError,
+    TeacherError, CacheMismatch, PruneError, CheckpointError, ParityError, FaceError, QuantizationError,
+    FloatingPointError)
 
 
 @dataclass(frozen=True)
@@ -123,12 +125,20 @@ def stage_configs(recipe: Recipe, source: str) -> tuple[PruneConfig, ExportConfi
     return p, replace(e, parity_source=e.parity_source or source), replace(q, calib_source=q.calib_source or source)
 
 
-def run(recipe: Recipe) -> dict[str, Artifact]:
+def run(recipe: Recipe, resume_from: str | Path | None = None) -> dict[str, Artifact]:
     """Run the recipe's stages into ``out_dir``, holding its lock (a second run into the same folder is refused;
-    under torchrun, rank 0 holds it for every rank)."""
+    under torchrun, rank 0 holds it for every rank). ``resume_from``: a state kept by ``optimize.state keep`` (a
+    committed one, from an earlier session), copied into ``out_dir``'s work folders that have none first."""
     if int(os.environ.get("RANK", "0")) != 0:
         return _run(recipe)
     with folder_lock(recipe.out_dir, "pipeline run"):
+        out = Path(recipe.out_dir)
+        if resume_from is not None:
+            state.restore(Path(resume_from), out)
+        elif (state.STATE_ROOT / out.name).is_dir() and not (out.is_dir() and state.work_folders(out)):
+            log.warning("pipeline: %s has no training state, but %s holds a kept one for a run of this name; to "
+                        "continue it, add --resume-from %s (starting afresh now)", out, state.STATE_ROOT / out.name,
+                        state.STATE_ROOT / out.name)
         return _run(recipe)
 
 
@@ -198,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
                                    "embedded default)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override, e.g. distill.loop.epochs=3")
+    ap.add_argument("--resume-from", metavar="DIR",
+                    help="continue from a state kept by `python -m optimize.state keep` (e.g. the committed "
+                         f"{state.STATE_ROOT}/<out_dir's name>): copied into out_dir's work folders that have none")
     args = ap.parse_args(argv)
     cfgio.setup_logging()
     try:
@@ -213,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         elif tck is not None and not recipe.train_teacher_if_missing:
             raise TeacherError(f"teacher_checkpoint {tck} does not exist; fix the path, or set "
                                "train_teacher_if_missing = true in the recipe to train [teacher] into it")
+        if args.resume_from and not Path(args.resume_from).is_dir():
+            raise cfgio.ConfigError(f"--resume-from {args.resume_from}: no such folder; give the folder "
+                                    f"`python -m optimize.state keep` wrote (e.g. {state.STATE_ROOT}/<run>)")
         out = Path(recipe.out_dir)
         if out.exists() and not out.is_dir():
             raise cfgio.ConfigError(f"out_dir {out} is a file; choose a folder (or a path that does not exist)")
@@ -220,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("pipeline: %s", e)
         return 2
     try:
-        arts = run(recipe)
+        arts = run(recipe, args.resume_from)
     except STAGE_ERRORS as e:  # found while running (a resume state, a busy folder, a failed check): one line
         log.error("pipeline: %s", e)
         return 1

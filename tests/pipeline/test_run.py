@@ -149,6 +149,7 @@ def _bad_recipe_cases():
         ("teacher checkpoint missing", 'teacher_checkpoint = "{tmp}/typo.safetensors"\n', [],
          "typo.safetensors does not exist; fix the path, or set train_teacher_if_missing = true"),
         ("out_dir is a file", 'out_dir = "{tmp}/t.safetensors"\n', [], "is a file"),
+        ("resume-from missing", "", ["--resume-from", "{tmp}/kept"], "kept: no such folder; give the folder"),
         ("lr inf", "[distill.loop]\nlr = inf\n", [], "lr"),
         ("weight decay nan", "[distill.loop]\nweight_decay = nan\n", [], "weight_decay"),
         ("framing file missing", '[distill.aug]\nframing = "{tmp}/none.json"\nframing_p = 0.5\n', [],
@@ -177,7 +178,7 @@ def test_main_reports_bad_input_in_one_line_before_training(tmp_path: Path, monk
 
 def test_a_missing_teacher_is_trained_only_when_the_recipe_says_so(tmp_path: Path, monkeypatch) -> None:
     seen = []
-    monkeypatch.setattr(pipeline, "run", lambda r: seen.append(r) or {})
+    monkeypatch.setattr(pipeline, "run", lambda r, resume_from=None: seen.append(r) or {})
     recipe = tmp_path / "r.toml"
     recipe.write_text(f'teacher_checkpoint = "{tmp_path}/later.safetensors"\ntrain_teacher_if_missing = true\n'
                       f'out_dir = "{tmp_path}/run"\n')
