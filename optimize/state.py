@@ -20,7 +20,6 @@ A restored state is trusted no more than any resume state: the trainer checks it
 from __future__ import annotations
 
 import argparse
-import hashlib
 import logging
 import shutil
 import sys
@@ -28,6 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ferry.io import sha256_file as _sha
 from optimize.trainer import ResumeError, read_resume_meta, record_state
 
 log = logging.getLogger(__name__)
@@ -40,14 +40,6 @@ RECORD = ".artifact.json"
 
 class StateError(ValueError):
     """A state that cannot be kept or restored: too large to commit, changing under the copy, or damaged."""
-
-
-def _sha(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _finished_steps(work: Path) -> set[int]:
