@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ferry.io import sha256_file as _sha
+from ferry.io import atomic_path, sha256_file as _sha
 from optimize.trainer import ResumeError, read_resume_meta, record_state
 
 log = logging.getLogger(__name__)
@@ -210,9 +210,8 @@ def restore(src: Path, run: Path) -> list[Path]:
             continue
         target.mkdir(parents=True, exist_ok=True)
         for f in files:
-            tmp = target / (f.name + ".restoring")
-            shutil.copy2(f, tmp)
-            tmp.replace(target / f.name)
+            with atomic_path(target / f.name) as tmp:
+                shutil.copy2(f, tmp)
             copied.append(target / f.name)
         epoch = read_resume_meta(kept / RESUME)["state"]["epoch"] if (kept / RESUME).is_file() else None
         log.info("state: restored %s -> %s (%s%d files)", kept, target,

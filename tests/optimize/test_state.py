@@ -93,7 +93,7 @@ def test_a_damaged_kept_file_is_refused_naming_it(tmp_path: Path) -> None:
         state.restore(tmp_path / "nowhere", tmp_path / "clone")
 
 
-def test_a_copy_taken_between_the_best_and_the_resume_write_is_not_kept(tmp_path: Path, monkeypatch) -> None:
+def test_a_copy_taken_between_the_best_and_the_resume_write_is_not_kept(tmp_path: Path) -> None:
     """The trainer writes best (epoch e), then resume (epoch e): a copy in between would pair epoch e's best with
     epoch e-1's resume state; keep retries and, if the files never settle, refuses."""
     work = tmp_path / "run" / "student" / "work"
