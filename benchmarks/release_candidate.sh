@@ -30,7 +30,8 @@ mkdir -p "$OUT"
 
 $PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" models/reference/fer_vgg_w48.fer2013.safetensors \
   --search models/reference --data "$FER2013_DIR" --tta flip --out "$OUT/profile_flip"
-$PY -m profiles.run "$INT8" --no-references --data "$FER2013_DIR" --profile profiles/tiago_pp_crowd.toml \
+# the lineage's teacher is measured beside it (the gate's paired drop vs teacher needs it), as the first profile does
+$PY -m profiles.run "$INT8" --search models/reference --data "$FER2013_DIR" --profile profiles/tiago_pp_crowd.toml \
   --tta flip,none --out "$OUT/crowd"
 $PY -m export.release --report "$OUT/profile_flip/profile.json" --artifact "$NAME.int8" --out "$B"
 $PY benchmarks/bench_robot.py --model "$B" --skip-latency --crop-policy --crop-detector yunet --per-class 100 \
