@@ -20,7 +20,9 @@ TAG=${TAG:-${BUNDLE#fer2013_}}
 OUT=${OUT:-reports/$TAG}
 B=models/release/$BUNDLE
 INT8=$RUN/int8/$NAME.int8.onnx
-STUDENT=$RUN/student/$NAME.safetensors.artifact.json
+# the final checkpoint's record: a prune chain's (pruned/) when the run has one, else the distilled student's
+STUDENT=$RUN/pruned/$NAME.safetensors.artifact.json
+[ -e "$STUDENT" ] || STUDENT=$RUN/student/$NAME.safetensors.artifact.json
 for f in "$INT8" "$RUN/onnx/$NAME.onnx" "$STUDENT" "$REF.safetensors.artifact.json" "$AGAINST"; do
   [ -e "$f" ] || { echo "release_candidate: $f does not exist (is the run finished? nox -s distill -- --recipe ...)" >&2; exit 2; }
 done
@@ -28,9 +30,10 @@ PREV=$(readlink models/release/current)
 mkdir -p "$OUT"
 { lscpu | grep -E 'Model name'; grep -o -w -E 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_int8' /proc/cpuinfo | sort -u | tr '\n' ' '; echo; date -u; } | tee "$OUT/host.txt"
 
-$PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" models/reference/fer_vgg_w48.fer2013.safetensors \
+# the teacher its lineage names (a committed reference) is found under --search and measured beside it
+$PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" \
   --search models/reference --data "$FER2013_DIR" --tta flip --out "$OUT/profile_flip"
-# the lineage's teacher is measured beside it (the gate's paired drop vs teacher needs it), as the first profile does
+# with the lineage's teacher again: the gate's paired drop vs teacher needs it
 $PY -m profiles.run "$INT8" --search models/reference --data "$FER2013_DIR" --profile profiles/tiago_pp_crowd.toml \
   --tta flip,none --out "$OUT/crowd"
 $PY -m export.release --report "$OUT/profile_flip/profile.json" --artifact "$NAME.int8" --out "$B"

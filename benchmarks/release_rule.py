@@ -14,7 +14,7 @@ The conditions (BENCHMARKS.md, "Frame context around the robot's crops" and "The
     breaks a tie in the candidate's favour only when it is ahead at all). The JSON must have been measured on this
     bundle's model and against the release ``current`` points at now.
 (b) validation accuracy on plain FER2013 crops: the candidate student's best ``val_acc`` (its checkpoint record) is no
-    more than ``--val-se`` below the reference student's.
+    more than ``--val-se`` below the reference student's (a pruned student's: its last prune step's recovery).
 (c) every ``--gate`` report (profile.json; ``@MODE`` for one TTA mode of a run over several) has a passing record of
     the bundle's model file (same sha256).
 Every condition is printed with what was observed and its limit, all of them, passing or not. Exit 0 when the rule
@@ -30,7 +30,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -85,21 +85,28 @@ def robot_check(robot: Dict[str, Any], path: str, model: str, current_model: str
                  "not ahead on the robot's crops: keep the current release")
 
 
-def _val_acc(rec: Dict[str, Any], path: str) -> float:
-    v = (rec.get("metrics") or {}).get("val_acc")
-    if not isinstance(v, (int, float)):
-        raise RuleInputError(f"{path}: no metrics.val_acc; give a student checkpoint's .artifact.json (the distill "
-                             "stage writes it beside the .safetensors)")
-    if (rec.get("metrics") or {}).get("unfinished"):
+def _best_val(rec: Dict[str, Any], path: str) -> Tuple[float, str]:
+    """The record's best validation accuracy and where it was reached. A distilled student's record has it at the
+    top (``metrics.val_acc``, ``best_epoch``); a pruned one's final model is its last step's recovery, so it is that
+    step's (``metrics.steps[-1]``)."""
+    m = rec.get("metrics") or {}
+    if m.get("unfinished"):
         raise RuleInputError(f"{path}: the record of an unfinished run's state; give the finished student's record")
-    return float(v)
+    v, where = m.get("val_acc"), f"epoch {m.get('best_epoch')}"
+    if v is None and m.get("steps"):
+        last = m["steps"][-1]
+        v, where = last.get("val_acc"), f"prune step {len(m['steps'])}, epoch {last.get('best_epoch')}"
+    if not isinstance(v, (int, float)):
+        raise RuleInputError(f"{path}: no metrics.val_acc (nor a last prune step's); give a student checkpoint's "
+                             ".artifact.json (the distill and prune stages write it beside the .safetensors)")
+    return float(v), where
 
 
 def val_check(cand: Dict[str, Any], cand_path: str, ref: Dict[str, Any], ref_path: str, se: float) -> Check:
     """(b): the candidate's best validation accuracy no more than ``se`` below the reference's."""
-    a, b = _val_acc(cand, cand_path), _val_acc(ref, ref_path)
-    return Check(f"best validation accuracy, plain FER2013 crops ({cand.get('name')} @ epoch "
-                 f"{cand['metrics'].get('best_epoch')} vs {ref.get('name')} {b:.4f}, less one SE {se:g})",
+    (a, where), (b, _) = _best_val(cand, cand_path), _best_val(ref, ref_path)
+    return Check(f"best validation accuracy, plain FER2013 crops ({cand.get('name')} @ {where} "
+                 f"vs {ref.get('name')} {b:.4f}, less one SE {se:g})",
                  round(a, 6), round(b - se, 6), "", a >= b - se - 1e-12,
                  "more than one standard error behind on validation: keep the current release")
 

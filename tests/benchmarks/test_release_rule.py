@@ -106,6 +106,22 @@ def test_there_must_be_a_current_release_other_than_the_candidate(world) -> None
         _decide(world)
 
 
+def test_a_pruned_students_validation_is_its_last_steps(world) -> None:
+    """A prune stage's record keeps validation per step; its final model is the last step's recovery, so (b) reads
+    that one, and names it."""
+    robot = _robot(world["tmp"] / "robot.json", "new.int8", "old.int8", 0.004)
+    steps = [{"step": 1, "val_acc": 0.7040, "best_epoch": 5}, {"step": 2, "val_acc": 0.6850, "best_epoch": 3}]
+    cand = world["tmp"] / "pruned.json"
+    cand.write_text(json.dumps({"name": "new.pruned30", "metrics": {"params": 1, "steps": steps}}))
+    res = rule.decide(world["new"], robot, cand, world["ref"], [world["gate"]])
+    b = res["checks"][1]
+    assert b["observed"] == pytest.approx(0.6850) and not b["ok"] and not res["holds"]
+    assert "prune step 2, epoch 3" in b["check"]
+    cand.write_text(json.dumps({"name": "new.pruned30", "metrics": {"params": 1}}))
+    with pytest.raises(rule.RuleInputError, match="no metrics.val_acc"):
+        rule.decide(world["new"], robot, cand, world["ref"], [world["gate"]])
+
+
 def test_an_unfinished_state_is_not_a_students_record(world) -> None:
     robot = _robot(world["tmp"] / "robot.json", "new.int8", "old.int8", 0.01)
     cand = _record(world["tmp"] / "cand.json", "new", 0.71, unfinished=True)
