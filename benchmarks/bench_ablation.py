@@ -223,17 +223,23 @@ def main(argv: list[str] | None = None) -> int:
                     help="copy each trial's resume state and best checkpoint to models/reference/ablation (commit "
                          "them at a session's end), train nothing; with --report-only, then score and report")
     args = ap.parse_args(argv)
-    if args.save_state:
-        for name in args.trials:
-            save_state(name, args.out_root)
+    from optimize.state import StateError
+
+    try:
+        if args.save_state:
+            for name in args.trials:
+                save_state(name, args.out_root)
+            if not args.report_only:
+                return 0
         if not args.report_only:
-            return 0
-    if not args.report_only:
-        for name in args.trials:
-            rc = run_trial(name, args.out_root, args.set)
-            if rc:
-                print(f"trial {name} exited {rc}; the report shows how far it got", file=sys.stderr)
-                break
+            for name in args.trials:
+                rc = run_trial(name, args.out_root, args.set)
+                if rc:
+                    print(f"trial {name} exited {rc}; the report shows how far it got", file=sys.stderr)
+                    break
+    except StateError as e:  # a state that is not one epoch's files, or a committed one that fails its records
+        print(f"bench_ablation: {e}", file=sys.stderr)
+        return 2
     from ferry import hostinfo
 
     write_report(score(args.out_root, args.trials), args.report, hostinfo.hardware())

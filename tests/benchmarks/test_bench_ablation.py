@@ -68,3 +68,16 @@ def test_save_state_with_report_only_saves_then_reports(tmp_path, monkeypatch):
     calls.clear()
     assert ab.main(["--trials", "mixup", "cutmix", "--save-state", "--report-only", "--report", str(report)]) == 0
     assert calls == [("save", "mixup"), ("save", "cutmix"), ("score", ("mixup", "cutmix"))] and report.exists()
+
+
+def test_a_state_that_cannot_be_kept_is_an_error_message_not_a_traceback(tmp_path, monkeypatch, capsys):
+    from optimize.state import StateError
+
+    def torn(name, root):
+        raise StateError(f"{root / name / 'work'}: the files changed while they were copied (a run writing them?)")
+
+    monkeypatch.setattr(ab, "save_state", torn)
+    assert ab.main(["--trials", "mixup", "--save-state", "--report", str(tmp_path / "r.md")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bench_ablation: ") and "changed while they were copied" in err
+    assert not (tmp_path / "r.md").exists()  # nothing scored after the error
