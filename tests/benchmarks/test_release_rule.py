@@ -122,6 +122,15 @@ def test_a_pruned_students_validation_is_its_last_steps(world) -> None:
         rule.decide(world["new"], robot, cand, world["ref"], [world["gate"]])
 
 
+def test_the_committed_fast_students_record_reads_as_its_last_recovery() -> None:
+    """The prune stage's real record (the fast artifact, 2 steps): BENCHMARKS gives 0.6877 after step 1, 0.6888 after
+    step 2 at epoch 4."""
+    path = Path(__file__).resolve().parents[2] / "models/reference/fer_vgg_w48.fer2013.pruned30.ens3kd.context.pruned25" \
+        ".safetensors.artifact.json"
+    val, where = rule._best_val(json.loads(path.read_text()), str(path))
+    assert val == pytest.approx(0.6888, abs=1e-4) and where == "prune step 2, epoch 4"
+
+
 def test_an_unfinished_state_is_not_a_students_record(world) -> None:
     robot = _robot(world["tmp"] / "robot.json", "new.int8", "old.int8", 0.01)
     cand = _record(world["tmp"] / "cand.json", "new", 0.71, unfinished=True)
