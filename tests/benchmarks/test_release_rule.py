@@ -12,6 +12,8 @@ import pytest
 from benchmarks import release_rule as rule
 from profile_fixtures import RECORDED_REPORT
 
+REPO = Path(__file__).resolve().parents[2]
+
 PASSING = "12650e4aaff1"  # the recorded report's int8 record, which passed tiago_pp under flip
 FAILING = "33a5965ad677"  # its torch teacher, which failed
 
@@ -125,8 +127,7 @@ def test_a_pruned_students_validation_is_its_last_steps(world) -> None:
 def test_the_committed_fast_students_record_reads_as_its_last_recovery() -> None:
     """The prune stage's real record (the fast artifact, 2 steps): BENCHMARKS gives 0.6877 after step 1, 0.6888 after
     step 2 at epoch 4."""
-    path = Path(__file__).resolve().parents[2] / "models/reference/fer_vgg_w48.fer2013.pruned30.ens3kd.context.pruned25" \
-        ".safetensors.artifact.json"
+    path = REPO / "models/reference/fer_vgg_w48.fer2013.pruned30.ens3kd.context.pruned25.safetensors.artifact.json"
     val, where = rule._best_val(json.loads(path.read_text()), str(path))
     assert val == pytest.approx(0.6888, abs=1e-4) and where == "prune step 2, epoch 4"
 
