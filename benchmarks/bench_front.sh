@@ -13,8 +13,8 @@ TTA=${TTA:-flip}
 A=$OUT/artifacts
 : "${FER2013_DIR:?set FER2013_DIR to the FER2013 folder}"
 mkdir -p "$A"
-lscpu | grep -E 'Model name' | tee "$OUT/host.txt"
-grep -o -w -E 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_int8' /proc/cpuinfo | sort -u | tr '\n' ' ' | tee -a "$OUT/host.txt"; echo
+source benchmarks/host.sh
+host_txt "$OUT/host.txt"
 CKPTS=(
   # issue 19's students still training (recipes/fer2013_ens_context_{long,prunekd,resnet}.toml): measured once their
   # checkpoints are committed under models/reference/, skipped (and said so) before

@@ -28,7 +28,8 @@ for f in "$INT8" "$RUN/onnx/$NAME.onnx" "$STUDENT" "$REF.safetensors.artifact.js
 done
 PREV=$(readlink models/release/current)
 mkdir -p "$OUT"
-{ lscpu | grep -E 'Model name'; grep -o -w -E 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_int8' /proc/cpuinfo | sort -u | tr '\n' ' '; echo; date -u; } | tee "$OUT/host.txt"
+source benchmarks/host.sh
+host_txt "$OUT/host.txt"
 
 # the teacher its lineage names (a committed reference) is found under --search and measured beside it
 $PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" \

@@ -1,0 +1,38 @@
+"""benchmarks/host.sh: the one place the shell benchmarks write the host their latency figures come from."""
+import re
+import subprocess
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+SCRIPTS = ("bench_front.sh", "release_candidate.sh")
+
+
+def test_host_txt_names_the_cpu_its_isa_flags_and_the_date(tmp_path):
+    out = tmp_path / "host.txt"
+    subprocess.run(["bash", "-c", 'source benchmarks/host.sh && host_txt "$0"', str(out)], cwd=REPO, check=True,
+                   capture_output=True)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 3, lines
+    assert lines[0].startswith("Model name:")
+    cpuinfo = Path("/proc/cpuinfo").read_text()
+    flags = set(lines[1].split())
+    assert flags <= {"avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8"}
+    assert ("avx2" in flags) == bool(re.search(r"\bavx2\b", cpuinfo))
+    assert re.search(r"\b20\d\d\b", lines[2]) and "UTC" in lines[2]
+
+
+def test_every_shell_benchmark_writes_its_host_through_host_sh():
+    for name in SCRIPTS:
+        text = (REPO / "benchmarks" / name).read_text()
+        assert "source benchmarks/host.sh" in text and 'host_txt "$OUT/host.txt"' in text, name
+        assert "lscpu" not in text, f"{name} writes its own host line: use host_txt"
+
+
+def test_release_candidate_names_the_missing_run_and_writes_nothing(tmp_path):
+    env = {"PATH": "/usr/bin:/bin", "FER2013_DIR": str(tmp_path), "RUN": str(tmp_path / "no_run"), "NAME": "x",
+           "BUNDLE": "fer2013_x", "REF": str(tmp_path / "ref"), "AGAINST": str(tmp_path / "a.json"),
+           "OUT": str(tmp_path / "out")}
+    r = subprocess.run(["bash", "benchmarks/release_candidate.sh"], cwd=REPO, env=env, capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "no_run/int8/x.int8.onnx does not exist" in r.stderr and "nox -s distill" in r.stderr
+    assert not (tmp_path / "out").exists()
