@@ -10,7 +10,9 @@
 #     REF=models/reference/fer_vgg_w48.fer2013.pruned30.ens3kd.context AGAINST=docs/bench/robot_context.json \
 #     bash benchmarks/release_candidate.sh
 # TAG (default: BUNDLE without its fer2013_ prefix) names the docs/bench outputs; OUT (default reports/$TAG) the
-# profiles. PROMOTE=0 applies the rule without moving `current`. The previous bundles are kept.
+# profiles. PROMOTE=0 applies the rule without moving `current`. The previous bundles are kept. PER_CLASS (default
+# 100) is bench_robot.py's --per-class: faces per emotion in the robot-crop benchmark, on the validation slice and on
+# the test faces; 1000 takes all of them (2,834 / 3,589). AGAINST must come from a run with the same PER_CLASS.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -38,8 +40,9 @@ $PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" \
 $PY -m profiles.run "$INT8" --search models/reference --data "$FER2013_DIR" --profile profiles/tiago_pp_crowd.toml \
   --tta flip,none --out "$OUT/crowd"
 $PY -m export.release --report "$OUT/profile_flip/profile.json" --artifact "$NAME.int8" --out "$B"
-$PY benchmarks/bench_robot.py --model "$B" --skip-latency --crop-policy --crop-detector yunet --per-class 100 \
-  --select-split val --against "$AGAINST" --out "docs/bench/robot_$TAG.md" --json-out "docs/bench/robot_$TAG.json"
+$PY benchmarks/bench_robot.py --model "$B" --skip-latency --crop-policy --crop-detector yunet \
+  --per-class "${PER_CLASS:-100}" --select-split val --against "$AGAINST" --out "docs/bench/robot_$TAG.md" \
+  --json-out "docs/bench/robot_$TAG.json"
 read -r MARGIN SHIFT < <($PY -c "import json,sys; c=json.load(open(sys.argv[1]))['crop_policy']['against']['select']['chosen']; print(c['margin'], c['shift_y'])" "docs/bench/robot_$TAG.json")
 $PY -m export.release --report "$OUT/profile_flip/profile.json" --artifact "$NAME.int8" --out "$B" \
   --crop-margin "$MARGIN" --crop-shift "$SHIFT"
