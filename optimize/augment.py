@@ -199,8 +199,8 @@ def context(params: torch.Tensor, h: int, w: int) -> torch.Tensor:
     n = params.shape[0]
     grid = params[:, CTX_GRID:CTX_GRID + 9].reshape(n, 1, 3, 3) * 120 + 60
     bg = F.interpolate(grid, size=(3 * h, 3 * w), mode="bicubic", align_corners=False)  # 3 face sides across
-    ys = torch.linspace(-1.5, 1.5, 3 * h, dtype=bg.dtype)
-    xs = torch.linspace(-1.5, 1.5, 3 * w, dtype=bg.dtype)
+    ys = torch.linspace(-1.5, 1.5, 3 * h, dtype=bg.dtype, device=bg.device)
+    xs = torch.linspace(-1.5, 1.5, 3 * w, dtype=bg.dtype, device=bg.device)
     bx, by, bw, bh, grey = (params[:, CTX_BLOCK + i].view(n, 1) for i in range(5))
     inside = (((ys.view(1, -1) >= by) & (ys.view(1, -1) < by + bh)).unsqueeze(2)
               & ((xs.view(1, -1) >= bx) & (xs.view(1, -1) < bx + bw)).unsqueeze(1)).unsqueeze(1)
@@ -208,7 +208,8 @@ def context(params: torch.Tensor, h: int, w: int) -> torch.Tensor:
 
 
 def apply(images: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
-    """uint8 (N, H, W) and (N, N_PARAMS) -> float32 (N, 1, H, W) pixels in [0, 255] (before normalisation)."""
+    """uint8 (N, H, W) and (N, N_PARAMS) -> float32 (N, 1, H, W) pixels in [0, 255] (before normalisation), on the
+    images' device (the trainer's GPU, or the CPU)."""
     x = images.float().unsqueeze(1)
     n, _, h, w = x.shape
     p = params.to(x.dtype)
@@ -234,8 +235,8 @@ def apply(images: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
     mean = x.mean(dim=(1, 2, 3), keepdim=True)
     x = (x - mean) * p[:, CONTRAST].view(n, 1, 1, 1) + mean + p[:, BRIGHT].view(n, 1, 1, 1)
     if torch.any(p[:, EW] > 0):
-        ys = (torch.arange(h, dtype=x.dtype) + 0.5) / h
-        xs = (torch.arange(w, dtype=x.dtype) + 0.5) / w
+        ys = (torch.arange(h, dtype=x.dtype, device=x.device) + 0.5) / h
+        xs = (torch.arange(w, dtype=x.dtype, device=x.device) + 0.5) / w
         iny = (ys.view(1, h) >= p[:, EY:EY + 1]) & (ys.view(1, h) < p[:, EY:EY + 1] + p[:, EH:EH + 1])
         inx = (xs.view(1, w) >= p[:, EX:EX + 1]) & (xs.view(1, w) < p[:, EX:EX + 1] + p[:, EW:EW + 1])
         box = (iny.unsqueeze(2) & inx.unsqueeze(1)).unsqueeze(1)

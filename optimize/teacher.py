@@ -117,7 +117,9 @@ def train_teacher(cfg: TeacherConfig, out_dir: Path, src: Artifact | None = None
     if trainer._rank() != 0:
         return None  # type: ignore[return-value]
     best, _ = checkpoint.load_model(best_tmp)
-    test = evaluate_split(best, data.test_x, data.test_y, pre)
+    # PublicTest on the device the run trained on (a GPU when it had one), then the CPU again for the save
+    test = evaluate_split(best.to(trainer.resolve_device(cfg.loop.device)), data.test_x, data.test_y, pre)
+    best = best.to("cpu")
     train_s = sum(h["epoch_s"] for h in state.history)
     card = card_for(cfg.model, best, pre, {"epoch": state.best_epoch, "val_acc": state.best_acc,
                                            "pretrained": pretrained_rec,

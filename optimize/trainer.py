@@ -184,7 +184,7 @@ def to_input(pixels: torch.Tensor, pre: Preprocess) -> torch.Tensor:
     x = pixels * pre.scale
     if pre.channels == 3:
         x = x.expand(-1, 3, -1, -1)
-    mean, std = (torch.from_numpy(v) for v in pre.channel_stats)
+    mean, std = (torch.from_numpy(v).to(x.device) for v in pre.channel_stats)
     return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
 
 
@@ -494,6 +494,10 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     n = len(train_labels)
     images_t = torch.from_numpy(np.ascontiguousarray(train_images))
     labels_t = torch.from_numpy(np.asarray(train_labels, np.int64))
+    # On a GPU the faces (uint8: 25,523 x 48 x 48 is 59 MB) and each epoch's augmentation rows live there, so the
+    # augmentation runs on the device too, not on the host's cores; on the CPU nothing moves.
+    on_gpu = device.type != "cpu"
+    images_d = images_t.to(device) if on_gpu else images_t
     steps_per_epoch = math.ceil(n / (cfg.batch_size * world))
     loss_fn = loss_fn or (lambda logits, y, idx, ep, prm: F.cross_entropy(logits, y,
                                                                              label_smoothing=cfg.label_smoothing))
@@ -508,6 +512,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
         gen = augment.epoch_generator(cfg.seed, epoch)
         order = torch.randperm(n, generator=gen)
         params = params_fn(epoch) if params_fn else augment.sample_params(n, aug_cfg, gen)
+        params_d = params.to(device) if on_gpu else params  # the loss still gets the host's rows
         mix_gen = augment.epoch_generator(cfg.seed + 7_919, epoch) if mixing_on(cfg) else None
         shard = order[rank::world]
         net.train()
@@ -521,7 +526,8 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
             lr = _lr_at(cfg, state, state.step, steps_per_epoch)
             for g in opt.param_groups:
                 g["lr"] = lr
-            x = to_input(augment.apply(images_t[idx], params[idx]), pre).to(device, non_blocking=True)
+            di = idx.to(device, non_blocking=True) if on_gpu else idx
+            x = to_input(augment.apply(images_d[di], params_d[di]), pre).to(device, non_blocking=True)
             y = labels_t[idx].to(device, non_blocking=True)
             lam, perm = 1.0, None
             if mix_gen is not None:
