@@ -20,7 +20,8 @@ Steps, each one's result written to OUT/gpu_check.json as soon as it is known (a
 5. cache throughput: the same runner (flip, two views a face) on the device and on the CPU: views/s.
 6. the long teachers, side by side, each for E = min(its recipe's loop.epochs, what the rest of ``--budget-s``
    holds at the probe's s/epoch). E is the run's ``loop.epochs`` (one cosine schedule over E epochs, in its record);
-   a run cut short of its recipe says so here. Each finished run's checkpoint and record are copied to OUT.
+   a run cut short of its recipe says so here. Each finished run's checkpoint and record are copied to OUT; a run
+   the deadline killed leaves its best epoch so far (``<name>.best_so_far.safetensors``, its card says which).
 
 Without a GPU every step still runs (on the CPU, parity rows then compare the CPU with itself and say so), which is
 how tests/benchmarks/test_gpu_check.py exercises this script.
@@ -50,6 +51,7 @@ from ferry import config as cfgio  # noqa: E402
 from ferry.hostinfo import hardware  # noqa: E402
 from ferry.io import write_json_atomic  # noqa: E402
 from ferry.splits import DataConfig, prepare_source  # noqa: E402
+from models import checkpoint  # noqa: E402
 from models.artifact import Artifact  # noqa: E402
 from optimize import augment  # noqa: E402
 from optimize.kd import _Runner  # noqa: E402
@@ -260,6 +262,11 @@ def main(argv: list[str] | None = None) -> int:
             row.update(name=art.name, val_acc=m["val_acc"], best_epoch=m["best_epoch"], train_wall_s=m["train_wall_s"],
                        test_none=m["test"]["accuracy"], test_flip=m["test"]["tta"]["flip"]["accuracy"],
                        val_curve=[h["val_acc"] for h in m["history"]])
+        elif (d / "work" / "best.safetensors").is_file():  # cut off: its best epoch so far, not a finished run
+            keep = args.out / f"{recipe_name(r)}.best_so_far.safetensors"
+            shutil.copy2(d / "work" / "best.safetensors", keep)
+            card = checkpoint.read_card(keep)
+            row.update(best_so_far=keep.name, best_epoch=card.get("epoch"), val_acc=card.get("val_acc"))
         rows.append(row)
     rep.put("long", {"wall_s": wall, "runs": rows})
     return 0 if all(c == 0 for c in codes) else 1
