@@ -14,6 +14,8 @@ so a killed write never leaves a half bundle that looks complete; the result is 
 
 from __future__ import annotations
 
+import datetime
+import hashlib
 import json
 import os
 import shutil
@@ -246,6 +248,40 @@ def write_bundle(art: Artifact, measured: Measurement, report: ProfileReport, ou
         os.replace(tmp, out_dir)
         if old is not None:
             shutil.rmtree(old)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return out_dir
+
+
+def recrop(src: str | Path, out_dir: str | Path, crop: dict[str, Any]) -> Path:
+    """A new bundle of ``src``'s model under another crop policy (``{"margin", "shift_y", "chosen_on"}``), written
+    atomically to ``out_dir`` (a new folder: the source bundle is kept). The crop policy is what the runtime does to
+    detector boxes before the model sees a face; nothing the manifest measured depends on it (accuracy and latency
+    are of the model on FER2013 crops, the self-test is the classifier's scores and the detector's boxes), so every
+    file is copied and every measurement carried over; the manifest gets the new ``crop`` block, a new ``created``
+    and ``derived_from`` (the source bundle's name, its manifest's sha256 and date, what changed)."""
+    src, out_dir = Path(src).resolve(), Path(out_dir).resolve()
+    if out_dir.exists():
+        raise BundleError(f"{out_dir} exists: a re-cropped bundle goes to a new folder (the previous one is kept)")
+    load_bundle(str(src))  # the source must be whole: files present, sha256s as its manifest says
+    raw = (src / MANIFEST).read_bytes()
+    m = json.loads(raw)
+    m["derived_from"] = {"bundle": src.name, "manifest_sha256": hashlib.sha256(raw).hexdigest(),
+                         "created": m.get("created"), "changed": ["crop"], "crop_before": m.get("crop")}
+    m["crop"] = dict(crop)
+    m["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    validate_manifest(m, f"manifest for {out_dir.name}")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out_dir.name}-", dir=out_dir.parent))
+    try:
+        for f in sorted(src.iterdir()):
+            if f.is_file() and f.name != MANIFEST:
+                shutil.copyfile(f, tmp / f.name)
+        (tmp / MANIFEST).write_text(json.dumps(m, indent=2) + "\n")
+        check_loadable(str(tmp))  # the robot's own reader, classifier and detector must accept it
+        os.chmod(tmp, 0o755)
+        os.replace(tmp, out_dir)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)

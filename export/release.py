@@ -3,6 +3,10 @@
 ``python -m export.release [--report reports/profile/profile.json] [--out models/release/NAME] [--name NAME]
 [--artifact NAME_OR_SHA] [--current]`` (``--out`` defaults to ``models/release/<the released artifact's name>``)
 
+``python -m export.release --from-bundle models/release/OLD --crop-margin M [--crop-shift S] --out
+models/release/NEW [--current]``: the same model under another crop policy (``export.bundle.recrop``: every file
+and measurement carried over, the manifest says what changed); no report is read.
+
 ``--current`` then points ``<out's folder>/current`` at the new bundle (atomically, after the bundle loads with the
 runtime's own reader), as ``ferry-robot --model models/release/current`` and ``nox -s ship`` expect; the previous
 bundles stay where they are for rollback.
@@ -140,6 +144,26 @@ CROP_CHOSEN_ON = ("the validation slice of Training pasted into 640x480 frames, 
                   "(bench_robot.py --crop-policy --select-split val)")
 
 
+def _recrop_main(args: argparse.Namespace) -> int:
+    from export.bundle import recrop
+
+    if args.crop_margin is None or not args.out:
+        log.error("release: --from-bundle needs --crop-margin and --out (a new folder; the source bundle is kept)")
+        return 2
+    crop = {"margin": args.crop_margin, "shift_y": args.crop_shift, "chosen_on": args.crop_chosen_on}
+    try:
+        out = recrop(Path(args.from_bundle), Path(args.out), crop)
+        if args.current:
+            point_current(out)
+    except (BundleError, ReleaseError) as e:
+        log.error("release: %s", e)
+        return 2
+    log.info("release: %s -> %s: crop margin %+.2f shift %+.2f", args.from_bundle, out, args.crop_margin,
+             args.crop_shift)
+    print(json.dumps({"bundle": str(out), "from": str(args.from_bundle), "crop": crop}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ferry-release", description=__doc__.splitlines()[0])
     ap.add_argument("--report", default="reports/profile/profile.json", help="profile.json from profiles.run")
@@ -153,8 +177,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--crop-shift", type=float, default=0.0, help="with --crop-margin: the crop centre's shift down")
     ap.add_argument("--crop-chosen-on", default=CROP_CHOSEN_ON, help="with --crop-margin: the faces the policy was "
                     "chosen on, as the manifest records it")
+    ap.add_argument("--from-bundle", metavar="DIR", help="re-crop: a new bundle (--out) of DIR's model under "
+                    "--crop-margin / --crop-shift, every measurement carried over; no --report is read")
     args = ap.parse_args(argv)
     setup_logging()
+    if args.from_bundle:
+        return _recrop_main(args)
     report = Path(args.report)
     if not report.exists():
         log.error("release: %s does not exist; run `nox -s profile` first", report)

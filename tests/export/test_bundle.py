@@ -326,3 +326,33 @@ def test_the_reader_refuses_a_bundle_whose_computation_differs(bundles, tmp_path
         (b / "selftest_faces.png").write_bytes((b / "selftest_frame.png").read_bytes())
     with pytest.raises(BundleError, match=needle):
         load_bundle(str(b))
+
+
+def test_recrop_is_the_same_model_under_another_crop_policy(bundles, tmp_path, capsys):
+    import hashlib
+    import shutil
+
+    from export import release as R
+    from ferry_robot import selftest
+    from ferry_robot.bundle import load_bundle
+
+    rel = tmp_path / "release"
+    rel.mkdir()
+    shutil.copytree(bundles["int8"], rel / "old")
+    before = (rel / "old" / "manifest.json").read_bytes()
+    assert R.main(["--from-bundle", str(rel / "old"), "--crop-margin", "-0.05", "--out", str(rel / "new"),
+                   "--current"]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["bundle"] == str(rel / "new")
+    old, new = json.loads(before), json.loads((rel / "new" / "manifest.json").read_text())
+    assert new["crop"] == {"margin": -0.05, "shift_y": 0.0, "chosen_on": R.CROP_CHOSEN_ON}
+    assert new["derived_from"] == {"bundle": "old", "manifest_sha256": hashlib.sha256(before).hexdigest(),
+                                   "created": old["created"], "changed": ["crop"], "crop_before": old.get("crop")}
+    assert {k: v for k, v in new.items() if k not in ("crop", "created", "derived_from")} == \
+        {k: v for k, v in old.items() if k not in ("crop", "created")}  # every measurement carried over
+    assert sorted(os.listdir(rel / "new")) == sorted(os.listdir(rel / "old"))
+    b = load_bundle(str(rel / "new"))
+    assert b.crop_policy().margin == -0.05 and selftest.run(b) == []
+    assert str((rel / "current").readlink()) == "new"
+    assert R.main(["--from-bundle", str(rel / "old"), "--crop-margin", "0", "--out", str(rel / "new")]) == 2  # exists
+    assert R.main(["--from-bundle", str(rel / "old"), "--out", str(rel / "x")]) == 2 and not (rel / "x").exists()
+    assert (rel / "old" / "manifest.json").read_bytes() == before  # the source is kept as it was
