@@ -17,8 +17,12 @@ case "${1:-}" in
 slim)
   FER=${FER2013_DIR:?set FER2013_DIR to the FER2013 folder}
   [ -d "$FER/train" ] && [ -d "$FER/test" ] || { echo "device_tree: $FER has no train/ and test/ folders" >&2; exit 2; }
-  [ -z "$(git status --porcelain)" ] || { echo "device_tree: the work tree has changes: commit them first (git status)" >&2; exit 2; }
-  BRANCH=$(git symbolic-ref -q --short HEAD) || { echo "device_tree: HEAD is detached (already slim? bash $0 restore)" >&2; exit 2; }
+  if [ -n "$(git status --porcelain)" ]; then
+    echo "device_tree: the work tree has changes: commit them first (git status)" >&2; exit 2
+  fi
+  if ! BRANCH=$(git symbolic-ref -q --short HEAD); then
+    echo "device_tree: HEAD is detached (already slim? bash $0 restore)" >&2; exit 2
+  fi
   mkdir -p .gpu
   IDX=$(mktemp)
   GIT_INDEX_FILE=$IDX git read-tree HEAD
@@ -35,7 +39,8 @@ slim)
   fi
   echo "$BRANCH" > .gpu/branch
   git switch -q --detach "$SLIM"
-  echo "device_tree: HEAD is $SLIM ($((SIZE / 1048576)) MiB with .gpu/fer2013.tar); run the call with carry [\".gpu\"], then: bash $0 restore"
+  echo "device_tree: HEAD is $SLIM ($((SIZE / 1048576)) MiB with .gpu/fer2013.tar)"
+  echo "device_tree: run the device call with carry [\".gpu\"], then: bash $0 restore"
   ;;
 restore)
   [ -f .gpu/branch ] || { echo "device_tree: no .gpu/branch: nothing to restore" >&2; exit 2; }
