@@ -54,7 +54,8 @@ from ferry.splits import DataConfig, prepare_source  # noqa: E402
 from models import checkpoint  # noqa: E402
 from models.artifact import Artifact  # noqa: E402
 from optimize import augment  # noqa: E402
-from optimize.kd import _Runner  # noqa: E402
+from optimize.kd import TeacherSignal, _Runner  # noqa: E402
+from optimize.kd import parity as kd_parity  # noqa: E402
 from optimize.trainer import resolve_device  # noqa: E402
 
 # issue 20, item 2: the two from-scratch families on the ablation's winning ingredients (base + crop training)
@@ -164,31 +165,26 @@ def probe_row(art: Artifact, wall_s: float, epochs: int) -> dict[str, Any]:
 
 def runner_rows(member: Artifact, faces: np.ndarray, device: torch.device, work: Path, threads: int,
                 n_cpu: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(logits parity, cache throughput) of the KD cache's torch runner, device vs CPU."""
-    params = augment.sample_params(len(faces), PARITY_AUG, augment.epoch_generator(1, 0))
-    cpu = _Runner(member, "flip", "torch", False, work, threads, device="cpu")
-    ref = cpu.logits(faces, params)
-    rows = []
-    for bf16 in (False, True):
-        r = _Runner(member, "flip", "torch", bf16, work, threads, device=str(device))
-        got = r.logits(faces, params)
-        d = (got - ref).abs()
-        rows.append({"runner": f"torch {device.type} {'bf16' if bf16 else 'fp32'}", "max_abs": float(d.max()),
-                     "mean_abs": float(d.mean()), "top1_agree": float((got.argmax(1) == ref.argmax(1)).float().mean())})
+    """(logits parity, cache throughput) of the KD cache's torch runner on the device against the CPU: the parity
+    is ``optimize.kd.parity`` (the check the cache's runners are chosen by) with the runner on the device."""
+    signal = TeacherSignal.of([member], "flip")
+    rows = [{"runner": f"torch {device.type} {'bf16' if bf16 else 'fp32'}",
+             **kd_parity(signal, faces, "torch", bf16, PARITY_AUG, work_dir=work, threads=threads,
+                         device=str(device))["members"][0]} for bf16 in (False, True)]
     parity = {"n": int(len(faces)), "reference": "torch cpu fp32", "rows": rows, "same_device": device.type == "cpu"}
+    params = augment.sample_params(len(faces), PARITY_AUG, augment.epoch_generator(1, 0))
 
-    def views_per_s(r: _Runner, n: int) -> float:
+    def views_per_s(dev: str, bf16: bool, n: int) -> float:
+        r = _Runner(member, "flip", "torch", bf16, work, threads, device=dev)
         r.logits(faces[:min(n, 256)], params[:min(n, 256)])  # warm-up
         t0 = time.perf_counter()
         r.logits(faces[:n], params[:n])
         return 2 * n / (time.perf_counter() - t0)
 
     speed = {"tta": "flip", "device": str(device), "cpu_threads": threads,
-             "cpu_fp32_views_per_s": views_per_s(cpu, min(n_cpu, len(faces))),
-             "device_fp32_views_per_s": views_per_s(_Runner(member, "flip", "torch", False, work, threads,
-                                                            device=str(device)), len(faces)),
-             "device_bf16_views_per_s": views_per_s(_Runner(member, "flip", "torch", True, work, threads,
-                                                            device=str(device)), len(faces))}
+             "cpu_fp32_views_per_s": views_per_s("cpu", False, min(n_cpu, len(faces))),
+             "device_fp32_views_per_s": views_per_s(str(device), False, len(faces)),
+             "device_bf16_views_per_s": views_per_s(str(device), True, len(faces))}
     return parity, speed
 
 

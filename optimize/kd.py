@@ -196,18 +196,19 @@ def _onnx_session(model: torch.nn.Module, pre: Preprocess, member: Artifact, wor
 
 
 def parity(signal: TeacherSignal, faces: np.ndarray, runner: str, bf16: bool, aug: augment.AugConfig,
-           seed: int = 0, work_dir: Path | None = None, threads: int = 0) -> dict[str, Any]:
-    """Each member's logits under ``runner`` against torch fp32 on ``faces`` (augmented as cached epoch 0):
-    max and mean |Δlogit|, top-1 agreement, and the same for the combined signal."""
+           seed: int = 0, work_dir: Path | None = None, threads: int = 0, device: str = "cpu") -> dict[str, Any]:
+    """Each member's logits under ``runner`` (a torch runner on ``device``) against torch fp32 on the CPU on
+    ``faces`` (augmented as cached epoch 0): max and mean |Δlogit|, top-1 agreement, and the same for the combined
+    signal."""
     params = augment.sample_params(len(faces), aug, augment.epoch_generator(seed + SEED_OFFSET, 0))
     rows, ref_all, got_all = [], [], []
     for m, t in zip(signal.members, signal.tta):
         ref = _Runner(m, t, "torch", False).logits(faces, params)
-        got = _Runner(m, t, runner, bf16, work_dir, threads).logits(faces, params)
+        got = _Runner(m, t, runner, bf16, work_dir, threads, device).logits(faces, params)
         ref_all.append(ref)
         got_all.append(got)
         rows.append(_diff(ref, got) | {"member": m.name})
-    out = {"runner": runner, "bf16": bf16, "n": int(len(faces)), "members": rows,
+    out = {"runner": runner, "bf16": bf16, "device": str(device), "n": int(len(faces)), "members": rows,
            "ensemble": _diff(signal.combine(ref_all), signal.combine(got_all))}
     return out
 

@@ -50,8 +50,8 @@ def test_every_step_runs_on_the_cpu_and_the_long_runs_come_back_as_records(tmp_p
     assert [p["epochs"] for p in steps["probe"]] == [2, 2] and all(p["s_per_epoch"] > 0 for p in steps["probe"])
     assert all(len(p["epoch_s"]) == 2 for p in steps["probe"])  # loop.epochs=3 caps the long runs, not the probe
     fp32, bf16 = steps["logits_parity"]["rows"]
-    assert fp32["runner"] == "torch cpu fp32" and fp32["max_abs"] < 1e-4 and fp32["top1_agree"] == 1.0
-    assert bf16["runner"] == "torch cpu bf16" and 0 <= bf16["top1_agree"] <= 1
+    assert fp32["runner"] == "torch cpu fp32" and fp32["max_abs"] < 1e-4 and fp32["top1_agreement"] == 1.0
+    assert bf16["runner"] == "torch cpu bf16" and 0 <= bf16["top1_agreement"] <= 1
     speed = steps["cache_throughput"]
     assert speed["device"] == "cpu" and speed["cpu_fp32_views_per_s"] > 0 and speed["device_bf16_views_per_s"] > 0
     plan = steps["long_plan"]["runs"]
