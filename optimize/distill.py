@@ -165,7 +165,8 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
                  "best_epoch": state.best_epoch, "epochs_run": state.epoch, "train_wall_s": train_s,
                  "cache_wall_s": t_cache, "cache": cache_info, "teacher": signal.describe(), "test": test,
                  "data_hash": data.content_hash, "embedded_default": data.embedded, "history": state.history,
-                 "hardware": hardware(), "teacher_test_accuracy": parent.metrics.get("test", {}).get("accuracy")},
+                 "hardware": hardware(), "teacher_test_accuracy":
+                     signal.members[0].metrics.get("test", {}).get("accuracy")},
     )
     art.save()
     log.info("distill: %s params %.2fM MACs %.1fM, val %.4f, PublicTest %.4f [98%% CI %.4f, %.4f] n=%d; "

@@ -4,6 +4,14 @@ teacher (trained when the recipe's teacher checkpoint is missing) → distill �
 Every stage writes its file and Artifact record under ``out_dir/<stage>/``; a rerun resumes training where it
 stopped and skips stages whose output already exists for the same input.
 
+The two training stages run in the order ``stages`` lists them, export and quantize after them:
+- ``["distill", "prune", …]`` — "prune the KD student": distil, then prune the student with KD recovery.
+- ``["prune", "distill", …]`` — "distil into the pruned net": prune ``[distill] init_checkpoint`` (or, when it is
+  ``""``, the teacher) with KD recovery from the recipe's teacher, then distil that teacher into the pruned net, whose
+  record heads the student's lineage (teacher-or-init → pruned → student → onnx → int8). Issue 19 measured this
+  route against the other at an equal graph: 68.77 % against 68.24 % PublicTest at 2.7× less CPU (BENCHMARKS.md,
+  "Prune the KD student").
+
 The data is read and split once (``ferry.splits.prepare_source``) and handed to every stage: the teacher (when its
 ``[data]`` is distill's), distill, prune, and the faces of export's parity check and of quantize's calibration and
 agreement sets (drawn from the training slice, unless the recipe names another source for them).
@@ -73,6 +81,20 @@ class Recipe:
         bad = [s for s in self.stages if s not in STAGES[1:]]
         if bad:
             raise ValueError(f"Recipe: unknown stage(s) {bad}; choose from {list(STAGES[1:])}")
+        twice = sorted({s for s in self.stages if self.stages.count(s) > 1})
+        if twice:
+            raise ValueError(f"Recipe: stage(s) {twice} listed twice in stages {list(self.stages)}; list each once")
+        rank = {"distill": 0, "prune": 0, "export": 1, "quantize": 2}  # distill and prune: either order
+        order = [rank[s] for s in self.stages]
+        if order != sorted(order):
+            raise ValueError(f"Recipe: stages {list(self.stages)} are out of order: the training stages (distill, "
+                             "prune, in either order) come first, then export, then quantize")
+
+    @property
+    def prune_first(self) -> bool:
+        """``stages`` lists prune before distill: "distil into the pruned net" (see the module's doc)."""
+        return ("prune" in self.stages and "distill" in self.stages
+                and self.stages.index("prune") < self.stages.index("distill"))
 
     def with_data(self, source: str) -> "Recipe":
         return replace(self, teacher=replace(self.teacher, data=replace(self.teacher.data, source=source)),
@@ -177,15 +199,25 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
             prepared(), recipe.teacher.model.preprocess()) if same else None)
     last = arts["teacher"]
     prune_cfg, export_cfg, quantize_cfg = stage_configs(recipe, str(source))
-    if "distill" in recipe.stages:
-        last = arts["distill"] = distill(last, recipe.distill, out / "student", prepared=prepared())
-    if "prune" in recipe.stages:
-        if isinstance(teacher, TeacherSignal):
-            teacher = replace(teacher, tta=(prune_cfg.teacher_tta,) * len(teacher.members)
-                              if prune_cfg.teacher_tta else teacher.tta)
-        same = prune_cfg.data == recipe.distill.data
-        last = arts["prune"] = prune(last, prune_cfg, out / "pruned", teacher=teacher or arts["teacher"],
-                                     prepared=prepared() if same else None)
+    if isinstance(teacher, TeacherSignal) and "prune" in recipe.stages:
+        teacher = replace(teacher, tta=(prune_cfg.teacher_tta,) * len(teacher.members)
+                          if prune_cfg.teacher_tta else teacher.tta)
+    for stage in [s for s in recipe.stages if s in ("distill", "prune")]:
+        if stage == "distill" and "prune" in arts:  # distil into the pruned net: the teacher stays the recipe's
+            cfg = replace(recipe.distill, init_checkpoint=str(arts["prune"].path),
+                          teacher=recipe.distill.teacher or str(arts["teacher"].path))
+            last = arts["distill"] = distill(arts["prune"], cfg, out / "student", prepared=prepared())
+        elif stage == "distill":
+            last = arts["distill"] = distill(last, recipe.distill, out / "student", prepared=prepared())
+        else:
+            src = last
+            if recipe.prune_first and recipe.distill.init_checkpoint:  # the net distill would have started from
+                src = Artifact.load(recipe.distill.init_checkpoint)
+                log.info("pipeline: pruning %s (%s) first, then distilling into it", src.name,
+                         recipe.distill.init_checkpoint)
+            same = prune_cfg.data == recipe.distill.data
+            last = arts["prune"] = prune(src, prune_cfg, out / "pruned", teacher=teacher or arts["teacher"],
+                                         prepared=prepared() if same else None)
     # export's parity faces and quantize's calibration / agreement faces: the training slice of the same split
     # (unless the recipe names another source for them)
     if "export" in recipe.stages:
@@ -226,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
         elif tck is not None and not recipe.train_teacher_if_missing:
             raise TeacherError(f"teacher_checkpoint {tck} does not exist; fix the path, or set "
                                "train_teacher_if_missing = true in the recipe to train [teacher] into it")
+        if recipe.prune_first and recipe.distill.init_checkpoint:
+            Artifact.load(recipe.distill.init_checkpoint)  # the net to prune first: a bad record is said now
         if args.resume_from and not Path(args.resume_from).is_dir():
             raise cfgio.ConfigError(f"--resume-from {args.resume_from}: no such folder; give the folder "
                                     f"`python -m optimize.state keep` wrote (e.g. {state.STATE_ROOT}/<run>)")

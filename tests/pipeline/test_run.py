@@ -13,6 +13,10 @@ from models.artifact import Artifact
 
 
 def _tiny_recipe(tmp_path: Path, root: Path) -> Recipe:
+    return recipe_from_dict(_tiny_dict(tmp_path, root))
+
+
+def _tiny_dict(tmp_path: Path, root: Path) -> dict:
     tiny = {"widths": [8, 16], "depth": 1}
     loop = {"epochs": 1, "batch_size": 32, "threads": 1}
     d = {
@@ -27,7 +31,7 @@ def _tiny_recipe(tmp_path: Path, root: Path) -> Recipe:
         "quantize": {"calib_n": 32, "eval_n": 16, "sensitivity_n": 8, "bench_runs": 5, "bench_warmup": 2,
                      "min_agreement": 0.0},
     }
-    return recipe_from_dict(d)
+    return d
 
 
 @pytest.mark.slow
@@ -42,6 +46,30 @@ def test_recipe_chains_every_stage_with_lineage(tmp_path: Path) -> None:
     assert int8.path.suffix == ".onnx"
     onnx.checker.check_model(str(int8.path))
     assert arts["prune"].metrics["params"] < arts["distill"].metrics["params"]
+
+
+@pytest.mark.slow
+def test_distil_into_the_pruned_net_trains_through_every_stage(tmp_path: Path) -> None:
+    """``stages = ["prune", "distill", ...]``: the teacher is pruned (KD recovery), then distilled into; the student
+    keeps the pruned graph (same parameter count, reloadable from its card) and the int8's lineage runs
+    teacher → pruned → student → onnx."""
+    from models import checkpoint
+
+    root = synthetic.generate(tmp_path / "emb", train_per_class=10, test_per_class=3)
+    r = recipe_from_dict({**_tiny_dict(tmp_path, root), "stages": ["prune", "distill", "export", "quantize"]})
+    assert r.prune_first
+    arts = run(r)
+    assert list(arts) == ["teacher", "prune", "distill", "export", "quantize"]
+    int8 = Artifact.load(arts["quantize"].path)
+    assert [e["stage"] for e in int8.lineage] == ["teacher", "pruned", "student", "onnx"]
+    assert [e["sha256"] for e in int8.lineage] == [arts[k].sha256 for k in ("teacher", "prune", "distill",
+                                                                               "export")]
+    assert arts["prune"].metrics["params"] < arts["teacher"].metrics["params"]
+    assert arts["distill"].metrics["params"] == arts["prune"].metrics["params"]
+    assert arts["distill"].config["init_checkpoint"] == str(arts["prune"].path)
+    model, card = checkpoint.load_model(arts["distill"].path)  # the pruned widths travel in the student's card
+    assert checkpoint.PRUNING_KEY in card
+    assert sum(p.numel() for p in model.parameters()) == arts["distill"].metrics["params"]
 
 
 @pytest.mark.slow
@@ -81,6 +109,88 @@ def test_a_users_own_timm_convnext_teaches_through_the_cache(tmp_path: Path) -> 
 def test_unknown_stage_is_refused() -> None:
     with pytest.raises(cfgio.ConfigError, match="unknown stage"):
         cfgio.from_dict(Recipe, {"stages": ["distill", "bake"]})
+
+
+@pytest.mark.parametrize("stages, fragment", [
+    (["distill", "distill"], "listed twice"),
+    (["export", "distill"], "out of order"),
+    (["distill", "quantize", "export"], "out of order"),
+])
+def test_stages_listed_twice_or_out_of_order_are_refused(stages, fragment) -> None:
+    with pytest.raises(cfgio.ConfigError, match=fragment):
+        cfgio.from_dict(Recipe, {"stages": stages})
+
+
+def test_the_training_stages_run_in_the_order_listed() -> None:
+    assert cfgio.from_dict(Recipe, {"stages": ["prune", "distill", "export", "quantize"]}).prune_first
+    assert not cfgio.from_dict(Recipe, {"stages": ["distill", "prune", "export"]}).prune_first
+    assert not cfgio.from_dict(Recipe, {"stages": ["prune", "export"]}).prune_first  # prune alone: the teacher
+
+
+def _wired_run(tmp_path: Path, monkeypatch, stages: list[str], init: str = "") -> tuple[dict, list]:
+    """``run`` with distill and prune replaced by recorders (no training): what each stage got as input."""
+    from dataclasses import replace
+
+    root = synthetic.generate(tmp_path / "emb", train_per_class=2, test_per_class=1)
+    teacher = Artifact.create(name="t", stage="teacher", path=_file(tmp_path / "t.safetensors"), config={},
+                              preprocessing={})
+    teacher.save()
+    init_art = None
+    if init:
+        init_art = Artifact.create(name="init", stage="teacher", path=_file(tmp_path / init), config={},
+                                   preprocessing={})
+        init_art.save()
+    calls = []
+
+    def fake_distill(src, cfg, out_dir, prepared=None):
+        calls.append(("distill", src.name, cfg.init_checkpoint, cfg.teacher))
+        art = Artifact.create(name="s", stage="student", path=_file(Path(out_dir) / "s.safetensors"), config={},
+                              preprocessing={}, parent=src)
+        art.save()
+        return art
+
+    def fake_prune(src, cfg, out_dir, teacher=None, prepared=None):
+        calls.append(("prune", src.name, getattr(teacher, "name", None)))
+        art = Artifact.create(name=f"{src.name}.p", stage="pruned", path=_file(Path(out_dir) / "p.safetensors"),
+                              config={}, preprocessing={}, parent=src)
+        art.save()
+        return art
+
+    monkeypatch.setattr(pipeline, "distill", fake_distill)
+    monkeypatch.setattr(pipeline, "prune", fake_prune)
+    r = recipe_from_dict({"out_dir": str(tmp_path / "run"), "teacher_checkpoint": str(teacher.path),
+                          "stages": stages, "distill": {"data": {"source": str(root)}}})
+    if init:
+        r = replace(r, distill=replace(r.distill, init_checkpoint=str(init_art.path)))
+    return run(r), calls
+
+
+def _file(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(path.name.encode())
+    return path
+
+
+def test_prune_first_prunes_the_init_checkpoint_then_distils_the_teacher_into_it(tmp_path: Path,
+                                                                                  monkeypatch) -> None:
+    arts, calls = _wired_run(tmp_path, monkeypatch, ["prune", "distill"], init="init.safetensors")
+    pruned = str(arts["prune"].path)
+    assert calls == [("prune", "init", "t"), ("distill", "init.p", pruned, str(tmp_path / "t.safetensors"))]
+    assert list(arts) == ["teacher", "prune", "distill"]
+    # the student's weights descend from the pruned net, which descends from the init checkpoint
+    assert [e["name"] for e in arts["distill"].lineage] == ["init", "init.p"]
+
+
+def test_prune_first_without_an_init_checkpoint_prunes_the_teacher(tmp_path: Path, monkeypatch) -> None:
+    arts, calls = _wired_run(tmp_path, monkeypatch, ["prune", "distill"])
+    assert [c[:2] for c in calls] == [("prune", "t"), ("distill", "t.p")]
+    assert calls[1][2] == str(arts["prune"].path)
+
+
+def test_distill_then_prune_prunes_the_student(tmp_path: Path, monkeypatch) -> None:
+    arts, calls = _wired_run(tmp_path, monkeypatch, ["distill", "prune"], init="init.safetensors")
+    assert calls == [("distill", "t", str(tmp_path / "init.safetensors"), ""), ("prune", "s", "t")]
+    assert list(arts) == ["teacher", "distill", "prune"]
 
 
 def test_later_stages_inherit_the_recipes_data_and_cache_epochs() -> None:
@@ -142,6 +252,10 @@ def _bad_recipe_cases():
         ("quantize typo", "[quantize]\ncalib_nn = 3\n", [], "unknown key(s) ['calib_nn']"),
         ("export bad value", "[export]\nopset = 11\n", [], "opset must be >= 17"),
         ("unknown stage", 'stages = ["bake"]\n', [], "unknown stage"),
+        ("stages out of order", 'stages = ["export", "distill"]\n', [], "out of order"),
+        ("prune first, broken init record",
+         'stages = ["prune", "distill"]\n[distill]\ninit_checkpoint = "{tmp}/t.safetensors"\n', [],
+         "no artifact record"),
         ("override without =", "", ["--set", "distill.loop"], "must look like key=value"),
         ("override typo", "", ["--set", "prune.ratoi=0.3"], "unknown key(s) ['ratoi']"),
         ("missing --data", "", ["--data", "{tmp}/no-such-fer2013"], "does not exist"),
