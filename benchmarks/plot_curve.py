@@ -1,0 +1,189 @@
+"""The validation curve of a training run, finished or not (issue 20: "record the validation curve so a later reader
+sees where the schedule saturates").
+
+    python benchmarks/plot_curve.py models/reference/resume/vgg48_crop300 --epochs 300 \
+        --out docs/bench/curve_vgg48_crop300
+
+The run is read from what ferry keeps, nothing is recomputed: a resume state (``work/resume.safetensors``, or a folder
+holding one, e.g. a state kept by ``python -m optimize.state keep``) or a finished checkpoint (its ``.artifact.json``
+``metrics.history``). Writes ``<out>.png`` (validation and training accuracy per epoch, the learning rate on a second
+axis) and ``<out>.md`` (how far the run got, the best epoch, the gain of the last epochs, the cost per epoch, a
+projection of the time left at the median epoch's cost, and every epoch's row).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+class CurveError(ValueError):
+    """An input that holds no training history ferry wrote."""
+
+
+def _resume_file(path: Path) -> Path | None:
+    """The resume state ``path`` names: the file itself, or the one in a folder (``resume.safetensors``,
+    ``work/resume.safetensors``, or the only ``*/work/resume.safetensors`` of a kept state)."""
+    if path.is_file():
+        return path
+    for cand in (path / "resume.safetensors", path / "work" / "resume.safetensors"):
+        if cand.is_file():
+            return cand
+    found = sorted(path.glob("*/work/resume.safetensors"))
+    return found[0] if len(found) == 1 else None
+
+
+def read_history(path: str | Path) -> tuple[list[dict[str, Any]], str]:
+    """The per-epoch rows of a run and what they were read from: a resume state's metadata (the newest: it is
+    rewritten every epoch), else a checkpoint's record (a finished run's, or a kept state's best so far)."""
+    from optimize.trainer import ResumeError, read_resume_meta
+
+    path = Path(path)
+    if not path.exists():
+        raise CurveError(f"{path}: no such file or folder; give a run's work/resume.safetensors, the folder that "
+                         "holds it, or a checkpoint with its .artifact.json")
+    resume = _resume_file(path)
+    why = "no resume state in it"
+    if resume is not None and not resume.name.endswith(".artifact.json"):
+        try:
+            return _checked(read_resume_meta(resume)["state"]["history"], resume), f"resume state `{resume}`"
+        except ResumeError as e:
+            why = str(e)
+    record = path if path.name.endswith(".artifact.json") else Path(str(path) + ".artifact.json")
+    if record.is_file():
+        try:
+            rec = json.loads(record.read_text())
+        except json.JSONDecodeError as e:
+            raise CurveError(f"{record}: not valid JSON ({e})") from None
+        metrics = rec.get("metrics") if isinstance(rec, dict) else None
+        hist = metrics.get("history") if isinstance(metrics, dict) else None
+        if isinstance(hist, list):
+            what = "kept unfinished run's record" if metrics.get("unfinished") else "finished checkpoint's record"
+            return _checked(hist, record), f"{what} `{record}`"
+    raise CurveError(f"{path}: neither a resume state ({why}) nor a checkpoint whose record holds a training "
+                     "history; give a run's work/resume.safetensors, the folder that holds it, or a checkpoint")
+
+
+def _checked(hist: list, where: Path) -> list[dict[str, Any]]:
+    need = ("epoch", "val_acc")
+    if not hist or not all(isinstance(h, dict) and all(k in h for k in need) for h in hist):
+        raise CurveError(f"{where}: its history has no epochs with {list(need)}; was the run started?")
+    return hist
+
+
+def summarise(hist: list[dict[str, Any]], total_epochs: int | None = None, window: int = 10) -> dict[str, Any]:
+    """How far the run got and whether it still gains: the best epoch, the best of the last ``window`` epochs
+    against the best before them, and the cost per epoch."""
+    vals = [float(h["val_acc"]) for h in hist]
+    best_i = max(range(len(vals)), key=vals.__getitem__)
+    recent, before = vals[-window:], vals[:-window]
+    secs = [float(h["epoch_s"]) for h in hist if "epoch_s" in h]
+    out: dict[str, Any] = {
+        "epochs_done": int(hist[-1]["epoch"]), "total_epochs": total_epochs,
+        "best_val": vals[best_i], "best_epoch": int(hist[best_i]["epoch"]), "last_val": vals[-1],
+        "window": len(recent), "best_recent": max(recent),
+        "gain_recent": (max(recent) - max(before)) if before else None,
+        "epoch_s_median": statistics.median(secs) if secs else None,
+        "epoch_s_min": min(secs) if secs else None, "epoch_s_max": max(secs) if secs else None,
+        "train_s": sum(secs) if secs else None,
+    }
+    if total_epochs and secs:
+        out["left_s"] = max(total_epochs - out["epochs_done"], 0) * out["epoch_s_median"]
+    return out
+
+
+def plot(hist: list[dict[str, Any]], png: Path, title: str, total_epochs: int | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [int(h["epoch"]) for h in hist]
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
+    ax.plot(ep, [h["val_acc"] for h in hist], "o-", ms=3, label="validation (plain crops)")
+    if all("train_acc" in h for h in hist):
+        ax.plot(ep, [h["train_acc"] for h in hist], "s--", ms=2, alpha=0.7, label="training (augmented views)")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("accuracy")
+    if total_epochs:
+        ax.set_xlim(0, total_epochs)
+    ax.grid(alpha=0.3)
+    if all("lr" in h for h in hist):
+        ax2 = ax.twinx()
+        ax2.plot(ep, [h["lr"] for h in hist], color="grey", lw=1, alpha=0.6, label="learning rate")
+        ax2.set_ylabel("learning rate")
+        ax2.set_ylim(bottom=0)
+        lines = ax.get_legend_handles_labels()
+        lines2 = ax2.get_legend_handles_labels()
+        ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="lower right", fontsize=8)
+    else:
+        ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png)
+    plt.close(fig)
+
+
+def report(hist: list[dict[str, Any]], s: dict[str, Any], source: str, what: str, png: Path) -> str:
+    from ferry.hostinfo import hardware
+
+    total = f" of {s['total_epochs']}" if s["total_epochs"] else ""
+    L = [f"# Validation curve: {what}", "",
+         f"Read from the {source} by `python benchmarks/plot_curve.py {what}`; nothing recomputed. "
+         f"Plot: `{png.name}`. Host of this report (not necessarily of the training): {hardware().get('cpu', '?')}.",
+         "", f"- epochs done: {s['epochs_done']}{total}",
+         f"- best validation: {s['best_val']:.4f} at epoch {s['best_epoch']}; last: {s['last_val']:.4f}"]
+    if s["gain_recent"] is not None:
+        L.append(f"- best of the last {s['window']} epochs against the best before them: "
+                 f"{s['gain_recent'] * 100:+.2f} pt")
+    if s["epoch_s_median"] is not None:
+        L.append(f"- cost per epoch: median {s['epoch_s_median']:.0f} s (min {s['epoch_s_min']:.0f}, max "
+                 f"{s['epoch_s_max']:.0f}); {s['train_s'] / 3600:.2f} h of training so far")
+    if s.get("left_s") is not None:
+        L.append(f"- left at the median epoch's cost: {s['left_s'] / 3600:.1f} h")
+    L += ["", "| epoch | val acc | train acc | train loss | lr | s | img/s |", "|---|---|---|---|---|---|---|"]
+
+    def f(h: dict, k: str, fmt: str) -> str:
+        return format(h[k], fmt) if k in h else "—"
+
+    for h in hist:
+        L.append(f"| {h['epoch']} | {h['val_acc']:.4f} | {f(h, 'train_acc', '.4f')} | {f(h, 'train_loss', '.4f')} | "
+                 f"{f(h, 'lr', '.2e')} | {f(h, 'epoch_s', '.0f')} | {f(h, 'img_per_s', '.0f')} |")
+    return "\n".join(L) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="work/resume.safetensors, a folder holding one, or a finished checkpoint")
+    ap.add_argument("--out", required=True, help="output path without suffix: writes <out>.png and <out>.md")
+    ap.add_argument("--epochs", type=int, default=0, help="the schedule's length (for the x axis and time left)")
+    ap.add_argument("--window", type=int, default=10, help="epochs of the recent-gain check (default 10)")
+    ap.add_argument("--title", default="", help="plot title (default: the run's path)")
+    args = ap.parse_args(argv)
+    if args.epochs < 0 or args.window < 1:
+        print("plot_curve: --epochs must be >= 0 and --window >= 1", file=sys.stderr)
+        return 2
+    try:
+        hist, source = read_history(args.run)
+    except CurveError as e:
+        print(f"plot_curve: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    png, md = out.with_name(out.name + ".png"), out.with_name(out.name + ".md")
+    s = summarise(hist, args.epochs or None, args.window)
+    plot(hist, png, args.title or args.run, args.epochs or None)
+    md.write_text(report(hist, s, source, args.run, png))
+    print(json.dumps({"png": str(png), "md": str(md), **{k: v for k, v in s.items() if v is not None}}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

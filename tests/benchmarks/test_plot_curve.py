@@ -1,0 +1,96 @@
+"""benchmarks/plot_curve.py reads a run's validation curve from what ferry keeps (a resume state, a kept state's
+folder, a finished checkpoint's record) and refuses anything else with one line naming the input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from benchmarks import plot_curve as pc
+from optimize import trainer
+
+
+def _history(n: int) -> list[dict]:
+    """n epochs whose validation rises by 2 pt an epoch, then the last three are .55 .54 and the best, .56."""
+    vals = [0.30 + 0.02 * i for i in range(n - 3)] + [0.55, 0.54, 0.56]
+    return [{"epoch": i + 1, "train_loss": 1.5 - 0.01 * i, "train_acc": 0.3 + 0.01 * i, "val_acc": v,
+             "lr": 1e-3, "epoch_s": 300.0 + i, "img_per_s": 80.0} for i, v in enumerate(vals)]
+
+
+def _resume_state(work: Path, hist: list[dict]) -> Path:
+    work.mkdir(parents=True)
+    model = torch.nn.Linear(4, 3)
+    opt = torch.optim.AdamW(model.parameters())
+    model(torch.zeros(2, 4)).sum().backward()
+    opt.step()
+    best = max(hist, key=lambda h: h["val_acc"])
+    state = trainer.TrainState(epoch=len(hist), step=10 * len(hist), best_acc=best["val_acc"],
+                               best_epoch=best["epoch"], history=hist)
+    trainer.save_resume(work / "resume.safetensors", model, opt, state, {"fingerprint": {}})
+    return work / "resume.safetensors"
+
+
+def test_a_kept_states_folder_gives_its_curve_plot_and_report(tmp_path: Path, capsys) -> None:
+    hist = _history(14)
+    _resume_state(tmp_path / "kept" / "work", hist)
+    out = tmp_path / "docs" / "curve"
+    assert pc.main([str(tmp_path / "kept"), "--epochs", "300", "--window", "5", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert (tmp_path / "docs" / "curve.png").stat().st_size > 1000
+    md = (tmp_path / "docs" / "curve.md").read_text()
+    best = max(hist, key=lambda h: h["val_acc"])
+    assert summary["best_epoch"] == best["epoch"] == 14 and summary["epochs_done"] == 14
+    assert f"best validation: {best['val_acc']:.4f} at epoch 14" in md and "resume state" in md
+    # the last 5 epochs' best (.56) against the best of epochs 1-9 (.30 + .02 * 8 = .46): +10 pt
+    assert summary["gain_recent"] == pytest.approx(0.10)
+    assert "+10.00 pt" in md
+    assert summary["left_s"] == pytest.approx((300 - 14) * (300.0 + 6.5))
+    assert md.count("\n| ") == 14 + 1  # a row per epoch, plus the header
+
+
+def test_a_finished_checkpoints_record_is_read_when_there_is_no_resume_state(tmp_path: Path) -> None:
+    ckpt = tmp_path / "t.safetensors"
+    ckpt.write_bytes(b"weights")
+    hist = _history(6)
+    (tmp_path / "t.safetensors.artifact.json").write_text(json.dumps({"metrics": {"history": hist}}))
+    got, source = pc.read_history(ckpt)
+    assert got == hist and source.startswith("finished checkpoint's record")
+    (tmp_path / "t.safetensors.artifact.json").write_text(json.dumps({"metrics": {"history": hist,
+                                                                                   "unfinished": True}}))
+    assert pc.read_history(ckpt)[1].startswith("kept unfinished run's record")
+
+
+def test_the_resume_state_wins_over_its_kept_record(tmp_path: Path) -> None:
+    resume = _resume_state(tmp_path / "work", _history(8))
+    (tmp_path / "work" / "resume.safetensors.artifact.json").write_text(
+        json.dumps({"metrics": {"history": _history(5), "unfinished": True}}))
+    hist, source = pc.read_history(resume)
+    assert len(hist) == 8 and source.startswith("resume state")
+
+
+def _junk(d: Path) -> Path:
+    (d / "x.safetensors").write_bytes(b"junk")
+    return d / "x.safetensors"
+
+
+def _empty_history(d: Path) -> Path:
+    (d / "y.safetensors").write_bytes(b"w")
+    (d / "y.safetensors.artifact.json").write_text(json.dumps({"metrics": {"history": []}}))
+    return d / "y.safetensors"
+
+
+@pytest.mark.parametrize("make, fragment", [
+    (lambda d: d / "nothing", "no such file or folder"),
+    (lambda d: d, "neither a resume state"),
+    (_junk, "neither a resume state (" ),
+    (_empty_history, "has no epochs"),
+], ids=["missing", "empty folder", "not a resume state", "empty history"])
+def test_an_input_without_a_history_is_one_line_and_exit_2(tmp_path: Path, capsys, make, fragment) -> None:
+    path = make(tmp_path)
+    assert pc.main([str(path), "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert fragment in err and "\n" not in err, err
+    assert not (tmp_path / "c.png").exists()
