@@ -164,6 +164,15 @@ def run(recipe: Recipe, resume_from: str | Path | None = None) -> dict[str, Arti
         return _run(recipe)
 
 
+def _portable(path: Path) -> str:
+    """``path`` relative to the working directory when it lies under it: a path a stage's resume fingerprint holds
+    must not change when the run continues from another clone or worktree (a later session's)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def _run(recipe: Recipe) -> dict[str, Artifact]:
     out = Path(recipe.out_dir)
     arts: dict[str, Artifact] = {}
@@ -179,6 +188,7 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
 
     tck = Path(recipe.teacher_checkpoint) if recipe.teacher_checkpoint else None
     teacher: Artifact | TeacherSignal | None = None  # what pruning recovery learns from
+    teacher_ref = str(tck)  # how a later stage names the teacher (distil into the pruned net)
     if tck is not None and ensemble_card.is_card(tck):  # an ensemble card teaches; its member 0 heads the lineage
         recipe = replace(recipe, distill=replace(recipe.distill, teacher=str(tck)))
         teacher = TeacherSignal.from_card(tck, recipe.distill.teacher_tta, recipe.distill.merge)
@@ -188,6 +198,7 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
     elif tck is not None and tck.exists():
         arts["teacher"] = Artifact.load(tck)
         log.info("pipeline: teacher %s (%s)", arts["teacher"].name, tck)
+        teacher_ref = recipe.teacher_checkpoint
     else:
         if tck is not None and not recipe.train_teacher_if_missing:
             raise TeacherError(f"teacher_checkpoint {tck} does not exist; fix the path, or set "
@@ -197,6 +208,7 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
         same = recipe.teacher.data == recipe.distill.data
         arts["teacher"] = train_teacher(recipe.teacher, out / "teacher", prepared=resized(
             prepared(), recipe.teacher.model.preprocess()) if same else None)
+        teacher_ref = _portable(arts["teacher"].path)
     last = arts["teacher"]
     prune_cfg, export_cfg, quantize_cfg = stage_configs(recipe, str(source))
     if isinstance(teacher, TeacherSignal) and "prune" in recipe.stages:
@@ -204,8 +216,8 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
                           if prune_cfg.teacher_tta else teacher.tta)
     for stage in [s for s in recipe.stages if s in ("distill", "prune")]:
         if stage == "distill" and "prune" in arts:  # distil into the pruned net: the teacher stays the recipe's
-            cfg = replace(recipe.distill, init_checkpoint=str(arts["prune"].path),
-                          teacher=recipe.distill.teacher or str(arts["teacher"].path))
+            cfg = replace(recipe.distill, init_checkpoint=_portable(arts["prune"].path),
+                          teacher=recipe.distill.teacher or teacher_ref)
             last = arts["distill"] = distill(arts["prune"], cfg, out / "student", prepared=prepared())
         elif stage == "distill":
             last = arts["distill"] = distill(last, recipe.distill, out / "student", prepared=prepared())

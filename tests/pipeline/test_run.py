@@ -158,10 +158,11 @@ def _wired_run(tmp_path: Path, monkeypatch, stages: list[str], init: str = "") -
 
     monkeypatch.setattr(pipeline, "distill", fake_distill)
     monkeypatch.setattr(pipeline, "prune", fake_prune)
-    r = recipe_from_dict({"out_dir": str(tmp_path / "run"), "teacher_checkpoint": str(teacher.path),
+    monkeypatch.chdir(tmp_path)  # the recipe's paths are relative, as the committed recipes' are
+    r = recipe_from_dict({"out_dir": "run", "teacher_checkpoint": "t.safetensors",
                           "stages": stages, "distill": {"data": {"source": str(root)}}})
     if init:
-        r = replace(r, distill=replace(r.distill, init_checkpoint=str(init_art.path)))
+        r = replace(r, distill=replace(r.distill, init_checkpoint=init))
     return run(r), calls
 
 
@@ -174,8 +175,8 @@ def _file(path: Path) -> Path:
 def test_prune_first_prunes_the_init_checkpoint_then_distils_the_teacher_into_it(tmp_path: Path,
                                                                                   monkeypatch) -> None:
     arts, calls = _wired_run(tmp_path, monkeypatch, ["prune", "distill"], init="init.safetensors")
-    pruned = str(arts["prune"].path)
-    assert calls == [("prune", "init", "t"), ("distill", "init.p", pruned, str(tmp_path / "t.safetensors"))]
+    # the distil stage's paths stay relative (its resume fingerprint holds them: a later session's worktree differs)
+    assert calls == [("prune", "init", "t"), ("distill", "init.p", "run/pruned/p.safetensors", "t.safetensors")]
     assert list(arts) == ["teacher", "prune", "distill"]
     # the student's weights descend from the pruned net, which descends from the init checkpoint
     assert [e["name"] for e in arts["distill"].lineage] == ["init", "init.p"]
@@ -184,12 +185,12 @@ def test_prune_first_prunes_the_init_checkpoint_then_distils_the_teacher_into_it
 def test_prune_first_without_an_init_checkpoint_prunes_the_teacher(tmp_path: Path, monkeypatch) -> None:
     arts, calls = _wired_run(tmp_path, monkeypatch, ["prune", "distill"])
     assert [c[:2] for c in calls] == [("prune", "t"), ("distill", "t.p")]
-    assert calls[1][2] == str(arts["prune"].path)
+    assert calls[1][2] == "run/pruned/p.safetensors" and arts["prune"].path == tmp_path / "run/pruned/p.safetensors"
 
 
 def test_distill_then_prune_prunes_the_student(tmp_path: Path, monkeypatch) -> None:
     arts, calls = _wired_run(tmp_path, monkeypatch, ["distill", "prune"], init="init.safetensors")
-    assert calls == [("distill", "t", str(tmp_path / "init.safetensors"), ""), ("prune", "s", "t")]
+    assert calls == [("distill", "t", "init.safetensors", ""), ("prune", "s", "t")]
     assert list(arts) == ["teacher", "distill", "prune"]
 
 
