@@ -32,7 +32,7 @@ def _resume_file(path: Path) -> Path | None:
     """The resume state ``path`` names: the file itself, or the one in a folder (``resume.safetensors``,
     ``work/resume.safetensors``, or the only ``*/work/resume.safetensors`` of a kept state)."""
     if path.is_file():
-        return path
+        return None if path.name.endswith(".artifact.json") else path
     for cand in (path / "resume.safetensors", path / "work" / "resume.safetensors"):
         if cand.is_file():
             return cand
@@ -51,7 +51,7 @@ def read_history(path: str | Path) -> tuple[list[dict[str, Any]], str]:
                          "holds it, or a checkpoint with its .artifact.json")
     resume = _resume_file(path)
     why = "no resume state in it"
-    if resume is not None and not resume.name.endswith(".artifact.json"):
+    if resume is not None:
         try:
             return _checked(read_resume_meta(resume)["state"]["history"], resume), f"resume state `{resume}`"
         except ResumeError as e:

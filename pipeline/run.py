@@ -188,7 +188,7 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
 
     tck = Path(recipe.teacher_checkpoint) if recipe.teacher_checkpoint else None
     teacher: Artifact | TeacherSignal | None = None  # what pruning recovery learns from
-    teacher_ref = str(tck)  # how a later stage names the teacher (distil into the pruned net)
+    teacher_ref = recipe.teacher_checkpoint  # how a later stage names the teacher (distil into the pruned net)
     if tck is not None and ensemble_card.is_card(tck):  # an ensemble card teaches; its member 0 heads the lineage
         recipe = replace(recipe, distill=replace(recipe.distill, teacher=str(tck)))
         teacher = TeacherSignal.from_card(tck, recipe.distill.teacher_tta, recipe.distill.merge)
@@ -198,7 +198,6 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
     elif tck is not None and tck.exists():
         arts["teacher"] = Artifact.load(tck)
         log.info("pipeline: teacher %s (%s)", arts["teacher"].name, tck)
-        teacher_ref = recipe.teacher_checkpoint
     else:
         if tck is not None and not recipe.train_teacher_if_missing:
             raise TeacherError(f"teacher_checkpoint {tck} does not exist; fix the path, or set "
