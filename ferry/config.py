@@ -17,6 +17,7 @@ import typing
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence, TypeVar
 
+from ferry import deadline
 from ferry.io import Busy
 
 T = TypeVar("T")
@@ -182,13 +183,14 @@ def stage_main(config_class: type, function: Callable[..., Any], argv: Sequence[
                prog: str, description: str, out: str, inputs: Sequence[Input] = (),
                load: Callable[[str], Any] | None = None, config_help: str = "TOML with the stage's config keys",
                set_example: str = "key=value", summary: Callable[[Any], dict[str, Any] | str] | None = None,
-               errors: tuple[type[BaseException], ...] = ()) -> int:
+               errors: tuple[type[BaseException], ...] = (), trains: bool = False) -> int:
     """The CLI of a stage ``function(*required_inputs, cfg, out_dir, **optional_inputs) -> result``.
 
     ``--config FILE`` and ``--set KEY=VALUE`` build ``config_class`` (:func:`config_from_args`); every ``inputs``
     flag is read with ``load`` (e.g. ``Artifact.load``); ``--out`` is the output folder. A bad config or input is
     one logged line and exit 2, before any work; an error of a type in ``errors`` raised by the stage is one logged
-    line and exit 1. On success ``summary(result)`` is printed as the last stdout line (JSON for a dict); a
+    line and exit 1. A stage that ``trains`` takes ``--stop-by WHEN`` (:mod:`ferry.deadline`): a training it stops is
+    a warning and exit 75. On success ``summary(result)`` is printed as the last stdout line (JSON for a dict); a
     ``None`` result (a non-zero torchrun rank) prints nothing. Returns the exit status."""
     ap = argparse.ArgumentParser(prog=prog, description=description)
     for i in inputs:
@@ -196,12 +198,17 @@ def stage_main(config_class: type, function: Callable[..., Any], argv: Sequence[
     ap.add_argument("--config", metavar="FILE", help=config_help)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=f"override, e.g. {set_example}")
     ap.add_argument("--out", default=out, metavar="DIR", help=f"output folder (default: {out})")
+    if trains:
+        ap.add_argument("--stop-by", metavar="WHEN", help="stop training at an epoch boundary so it ends by WHEN "
+                        f"({deadline.FORMS}); exit {deadline.EXIT_UNFINISHED}, and the same command continues it")
     args = ap.parse_args(argv)
     setup_logging()
     if inputs and load is None:
         raise TypeError("stage_main: inputs need a load function")
     try:
         cfg = config_from_args(config_class, args.config, args.set)
+        if trains:
+            deadline.set_env(args.stop_by)  # a bad WHEN (or FERRY_STOP_BY) is bad input: exit 2
         loaded = {i.dest: load(getattr(args, i.dest)) for i in inputs  # type: ignore[misc]
                   if getattr(args, i.dest) is not None}
         if Path(args.out).exists() and not Path(args.out).is_dir():
@@ -216,6 +223,9 @@ def stage_main(config_class: type, function: Callable[..., Any], argv: Sequence[
     except (Busy,) + tuple(errors) as e:
         log.error("%s: %s", prog, e)
         return 1
+    except deadline.StopBy as e:
+        log.warning("%s: %s", prog, e)
+        return deadline.EXIT_UNFINISHED
     if result is not None and summary is not None:
         line = summary(result)
         print(line if isinstance(line, str) else json.dumps(line))

@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                                                              "or ensemble card (NAME.ensemble.json)")],
                             config_help="TOML with DistillConfig fields and [student] [data] [loop] [aug] tables",
                             set_example="loop.epochs=3", summary=summary_json,
-                            errors=(ResumeError, CacheMismatch, TeacherError, FloatingPointError))
+                            errors=(ResumeError, CacheMismatch, TeacherError, FloatingPointError), trains=True)
 
 
 if __name__ == "__main__":

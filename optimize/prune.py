@@ -355,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
         errors=(PruneError, checkpoint.CheckpointError, ResumeError, FloatingPointError),
         summary=lambda art: {"artifact": str(art.record_path), "params": art.metrics["params"],
                              "macs": art.metrics["macs"], "agreement_with_parent": art.metrics["agreement_with_parent"],
-                             "test_accuracy": art.metrics["test"]["accuracy"]})
+                             "test_accuracy": art.metrics["test"]["accuracy"]}, trains=True)
 
 
 if __name__ == "__main__":

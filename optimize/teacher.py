@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
                             description="Train a FER2013 teacher (resumable).", out="artifacts/teacher",
                             config_help="TOML with [model] [data] [loop] [aug] tables (see recipes/)",
                             set_example="loop.epochs=5", summary=summary_json,
-                            errors=(ResumeError, FloatingPointError))
+                            errors=(ResumeError, FloatingPointError), trains=True)
 
 
 if __name__ == "__main__":

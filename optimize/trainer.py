@@ -3,7 +3,8 @@
 Reads top to bottom: per epoch, a seeded permutation and seeded augmentation parameters (so an epoch is
 reproducible from (seed, epoch) alone), a loss over the batch, an evaluation on the validation slice, an atomic
 checkpoint of everything needed to resume (model, optimizer, schedule, RNG, history) and the best model so far.
-A kill -9 loses at most the epoch in flight. With ``torchrun`` (gloo on CPU) each rank trains on its shard and
+A kill -9 loses at most the epoch in flight; a deadline (``--stop-by``, :mod:`ferry.deadline`) stops
+before an epoch that would not end by it, so a session's end loses nothing. With ``torchrun`` (gloo on CPU) each rank trains on its shard and
 gradients are averaged by DistributedDataParallel; rank 0 evaluates and writes.
 """
 
@@ -29,6 +30,7 @@ from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
+from ferry import deadline as stop_by
 from ferry.hostinfo import bf16_pays, isa
 from ferry.io import atomic_path, folder_lock
 from ferry_robot.preprocess import Preprocess
@@ -502,12 +504,29 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     loss_fn = loss_fn or (lambda logits, y, idx, ep, prm: F.cross_entropy(logits, y,
                                                                              label_smoothing=cfg.label_smoothing))
     stop_at = cfg.epochs if max_epochs_this_run is None else min(cfg.epochs, state.epoch + max_epochs_this_run)
+    deadline = stop_by.from_env()  # --stop-by / FERRY_STOP_BY: stop at an epoch boundary before it
+    timed: list[float] = []  # this process's whole epochs (training, validation, save), in seconds
 
     while state.epoch < stop_at:
         if state.best_epoch >= 0 and state.epoch - state.best_epoch > cfg.patience:
             log.info("%s: early stop at epoch %d, no better val_acc for %d epochs (best %.4f @ %d)", desc,
                      state.epoch, cfg.patience, state.best_acc, state.best_epoch)
             break
+        if deadline is not None:  # rank 0 decides for every rank, so they stop together
+            why = None
+            if rank == 0:
+                try:
+                    stop_by.check(deadline, timed, [h["epoch_s"] for h in state.history], desc=desc,
+                                  epoch=state.epoch, epochs=cfg.epochs, where=str(work_dir))
+                except stop_by.StopBy as e:
+                    why = str(e)
+            if world > 1:
+                box = [why]
+                dist.broadcast_object_list(box, src=0)
+                why = box[0]
+            if why is not None:
+                raise stop_by.StopBy(why)
+        epoch_t0 = time.time()
         epoch = state.epoch
         gen = augment.epoch_generator(cfg.seed, epoch)
         order = torch.randperm(n, generator=gen)
@@ -578,6 +597,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
             box = [state.__dict__ if rank == 0 else None]
             dist.broadcast_object_list(box, src=0)
             state = TrainState(**box[0])
+        timed.append(time.time() - epoch_t0)
     if device.type != "cpu":
         model.to("cpu")  # callers save, prune and evaluate on the CPU
     return state

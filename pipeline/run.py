@@ -41,7 +41,7 @@ from pathlib import Path
 
 from export.onnx_export import ExportConfig, FaceError, ParityError, export
 from export.quantize import QuantizationError, QuantizeConfig, quantize
-from ferry import config as cfgio
+from ferry import config as cfgio, deadline
 from ferry.data import DataError, resolve_data_dir
 from ferry.io import Busy, folder_lock
 from ferry.splits import draw_faces, prepare_source, resized, resolve_source
@@ -254,9 +254,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume-from", metavar="DIR",
                     help="continue from a state kept by `python -m optimize.state keep` (e.g. the committed "
                          f"{state.STATE_ROOT}/<out_dir's name>): copied into out_dir's work folders that have none")
+    ap.add_argument("--stop-by", metavar="WHEN", help="stop the training stages at an epoch boundary so they end by "
+                    f"WHEN ({deadline.FORMS}); exit {deadline.EXIT_UNFINISHED}, and the same command continues")
     args = ap.parse_args(argv)
     cfgio.setup_logging()
     try:
+        try:
+            deadline.set_env(args.stop_by)
+        except ValueError as e:
+            raise cfgio.ConfigError(str(e)) from e
         recipe = load_recipe(args.recipe, args.set)
         if args.data:
             recipe = recipe.with_data(args.data)
@@ -285,6 +291,9 @@ def main(argv: list[str] | None = None) -> int:
     except STAGE_ERRORS as e:  # found while running (a resume state, a busy folder, a failed check): one line
         log.error("pipeline: %s", e)
         return 1
+    except deadline.StopBy as e:  # --stop-by: the stage in flight stopped at an epoch boundary; rerun to continue
+        log.warning("pipeline: %s", e)
+        return deadline.EXIT_UNFINISHED
     print(json.dumps({k: str(a.record_path) for k, a in arts.items()}))
     return 0
 

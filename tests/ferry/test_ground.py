@@ -8,6 +8,7 @@ import logging
 import os
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,6 +100,33 @@ def test_stage_main_maps_the_stages_typed_errors_to_exit_1(tmp_path, caplog, cap
         _toy_main(["--src", str(tmp_path / "a")], [], tmp_path, raises=RuntimeError("bug"))
     assert _toy_main(["--src", str(tmp_path / "a")], [], tmp_path, result=None) == 0  # a torchrun rank > 0
     assert capsys.readouterr().out == ""
+
+
+def test_stage_main_stop_by_reaches_the_stage_and_a_stopped_training_exits_75(tmp_path, caplog, capsys, monkeypatch):
+    from ferry import deadline
+
+    monkeypatch.delenv(deadline.ENV, raising=False)
+    (tmp_path / "a").write_text("x")
+    seen: list = []
+
+    def stage(src, cfg, out_dir, teacher=None):
+        seen.append(os.environ.get(deadline.ENV))
+        raise deadline.StopBy("teacher: stopped before epoch 23 of 300 ...")
+
+    def main(*argv: str, trains: bool = True) -> int:
+        return cfgio.stage_main(ToyConfig, stage, ["--src", str(tmp_path / "a"), *argv], prog="toy",
+                                description="a toy stage", out=str(tmp_path / "o"), load=str,
+                                inputs=[cfgio.Input("--src", "input")], summary=lambda r: r, trains=trains)
+
+    assert main("--stop-by", "+1h") == deadline.EXIT_UNFINISHED == 75 and capsys.readouterr().out == ""
+    assert seen and abs(float(seen[0]) - (time.time() + 3600)) < 60  # the instant, resolved once by the CLI
+    assert "toy: teacher: stopped before epoch 23" in caplog.text
+    caplog.clear()
+    seen.clear()
+    assert main("--stop-by", "soon") == 2 and not seen
+    assert "--stop-by 'soon': not a time" in caplog.text
+    with pytest.raises(SystemExit):  # a stage that does not train has no --stop-by
+        main("--stop-by", "+1h", trains=False)
 
 
 @pytest.mark.parametrize("module, argv, fragment", [

@@ -52,6 +52,32 @@ def test_resume_continues_from_the_last_epoch_and_matches_an_uninterrupted_run(t
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
 
 
+def test_a_deadline_stops_before_an_epoch_that_would_not_end_by_it_and_the_rerun_continues_exactly(
+        tmp_path: Path, monkeypatch) -> None:
+    """--stop-by (FERRY_STOP_BY): a resumed run whose recorded epochs say the next would end after the deadline
+    stops before it, its resume state untouched; the same call without the deadline continues to the same weights
+    as an uninterrupted run. A fresh run under a far deadline trains to the end."""
+    from ferry import deadline
+
+    full, _ = _fit(tmp_path / "full", 3)
+    _fit(tmp_path / "cut", 3, max_run=1)
+    resume = tmp_path / "cut" / "resume.safetensors"
+    before = resume.read_bytes()
+    monkeypatch.setenv(deadline.ENV, f"{time.time() + 3600:.0f}")
+    monkeypatch.setattr(deadline, "FIRST_EPOCH_MARGIN", 1e6)  # epoch 1's recorded time x 1e6 > an hour
+    with pytest.raises(deadline.StopBy) as e:
+        _fit(tmp_path / "cut", 3)
+    assert "stopped before epoch 2 of 3" in str(e.value) and str(tmp_path / "cut") in str(e.value)
+    assert resume.read_bytes() == before
+    _, st = _fit(tmp_path / "far", 3)  # nothing recorded, then this process's own (short) epochs: no stop
+    assert st.epoch == 3
+    monkeypatch.delenv(deadline.ENV)
+    resumed, st = _fit(tmp_path / "cut", 3)
+    assert st.epoch == 3
+    for (k, a), (_, b) in zip(full.state_dict().items(), resumed.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
+
+
 def test_resume_state_in_parts_each_under_the_limit_resumes_exactly(tmp_path: Path, monkeypatch) -> None:
     """A resume state larger than RESUME_PART_BYTES is split into part files (so a run's work/ folder can be
     committed and continued next session); resuming from the parts is bit-identical to an uninterrupted run."""

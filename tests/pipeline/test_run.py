@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import onnx
@@ -298,6 +299,30 @@ def test_a_missing_teacher_is_trained_only_when_the_recipe_says_so(tmp_path: Pat
     recipe.write_text(f'teacher_checkpoint = "{tmp_path}/later.safetensors"\ntrain_teacher_if_missing = true\n'
                       f'out_dir = "{tmp_path}/run"\n')
     assert pipeline.main(["--recipe", str(recipe)]) == 0 and seen[0].train_teacher_if_missing
+
+
+def test_stop_by_a_stopped_stage_exits_75_and_a_bad_deadline_is_refused_before_anything(
+        tmp_path: Path, monkeypatch, caplog, capsys) -> None:
+    from ferry import deadline
+
+    monkeypatch.delenv(deadline.ENV, raising=False)
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(f'out_dir = "{tmp_path}/run"\n')
+    seen = []
+
+    def stopped(r):
+        seen.append(os.environ.get(deadline.ENV))
+        raise deadline.StopBy("distill: stopped before epoch 12 of 40 ...")
+
+    monkeypatch.setattr(pipeline, "_run", stopped)
+    assert pipeline.main(["--recipe", str(recipe), "--stop-by", "+2h"]) == deadline.EXIT_UNFINISHED
+    assert seen and seen[0] is not None and "pipeline: distill: stopped before epoch 12" in caplog.text
+    assert capsys.readouterr().out == ""
+    monkeypatch.setattr(pipeline, "_run", lambda r: pytest.fail("ran with a bad --stop-by"))
+    caplog.clear()
+    assert pipeline.main(["--recipe", str(recipe), "--stop-by", "tonight"]) == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and "--stop-by 'tonight': not a time" in errors[0]
 
 
 @pytest.mark.parametrize("what", ["resume state", "busy folder"])
