@@ -10,6 +10,9 @@ exits 75 (EX_TEMPFAIL: "unfinished, try again"); the same command continues the 
     python -m optimize.teacher --config recipes/teacher_vgg48_crop300.toml --out artifacts/teachers/vgg48_crop300 \\
         --stop-by 09:40; python -m optimize.state keep artifacts/teachers/vgg48_crop300 --recipe ...
 
+The deadline cuts training epochs (teacher, distillation, a prune step's recovery); the work between them (a KD
+cache's build, export, quantisation) runs to its end. Under ``nox`` the exit 75 shows as a failed command.
+
 WHEN is a clock time ``HH:MM`` (local time; the next such time, so 00:30 said at 23:00 is tomorrow), a duration
 from now ``+90m`` / ``+2h`` / ``+1h30m`` / ``+45s``, or an ISO date-time ``2026-12-22T09:40``. The CLIs write the
 resolved instant into the environment as epoch seconds, so every process of a run shares one deadline.

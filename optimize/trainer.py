@@ -3,9 +3,9 @@
 Reads top to bottom: per epoch, a seeded permutation and seeded augmentation parameters (so an epoch is
 reproducible from (seed, epoch) alone), a loss over the batch, an evaluation on the validation slice, an atomic
 checkpoint of everything needed to resume (model, optimizer, schedule, RNG, history) and the best model so far.
-A kill -9 loses at most the epoch in flight; a deadline (``--stop-by``, :mod:`ferry.deadline`) stops
-before an epoch that would not end by it, so a session's end loses nothing. With ``torchrun`` (gloo on CPU) each rank trains on its shard and
-gradients are averaged by DistributedDataParallel; rank 0 evaluates and writes.
+A kill -9 loses at most the epoch in flight; a deadline (``--stop-by``, :mod:`ferry.deadline`) stops the run
+before an epoch that would not end by it, so a session's end loses nothing. With ``torchrun`` (gloo on CPU) each
+rank trains on its shard and gradients are averaged by DistributedDataParallel; rank 0 evaluates and writes.
 """
 
 from __future__ import annotations
