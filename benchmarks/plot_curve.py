@@ -2,13 +2,16 @@
 sees where the schedule saturates").
 
     python benchmarks/plot_curve.py models/reference/resume/vgg48_crop300 --epochs 300 \
+        --against models/reference/fer_vgg_w48.fer2013.safetensors="w48, 80 epochs" \
         --out docs/bench/curve_vgg48_crop300
 
 The run is read from what ferry keeps, nothing is recomputed: a resume state (``work/resume.safetensors``, or a folder
 holding one, e.g. a state kept by ``python -m optimize.state keep``) or a finished checkpoint (its ``.artifact.json``
 ``metrics.history``). Writes ``<out>.png`` (validation and training accuracy per epoch, the learning rate on a second
 axis) and ``<out>.md`` (how far the run got, the best epoch, the gain of the last epochs, the cost per epoch, a
-projection of the time left at the median epoch's cost, and every epoch's row).
+projection of the time left at the median epoch's cost, and every epoch's row). ``--against RUN[=LABEL]`` (repeatable)
+draws other runs' validation curves beside it (e.g. the shorter schedule it is meant to beat) and sets them side by
+side at the same epoch and at their ends.
 """
 
 from __future__ import annotations
@@ -99,7 +102,26 @@ def summarise(hist: list[dict[str, Any]], total_epochs: int | None = None, windo
     return out
 
 
-def plot(hist: list[dict[str, Any]], png: Path, title: str, total_epochs: int | None = None) -> None:
+def compare(hist: list[dict[str, Any]], ref: list[dict[str, Any]]) -> dict[str, Any]:
+    """A reference run against this one: its validation at this run's last epoch (when it got that far), its best
+    up to that epoch, and its best and length overall."""
+    done = int(hist[-1]["epoch"])
+    upto = [float(h["val_acc"]) for h in ref if int(h["epoch"]) <= done]
+    at = [float(h["val_acc"]) for h in ref if int(h["epoch"]) == done]
+    vals = [float(h["val_acc"]) for h in ref]
+    best_i = max(range(len(vals)), key=vals.__getitem__)
+    return {"epochs": int(ref[-1]["epoch"]), "best_val": vals[best_i], "best_epoch": int(ref[best_i]["epoch"]),
+            "val_at": at[0] if at else None, "best_upto": max(upto) if upto else None, "at_epoch": done}
+
+
+def _against(spec: str) -> tuple[str, str]:
+    """``RUN[=LABEL]`` -> (run, label); the label defaults to the run's path."""
+    run, _, label = spec.partition("=")
+    return run, (label or run)
+
+
+def plot(hist: list[dict[str, Any]], png: Path, title: str, total_epochs: int | None = None,
+         refs: list[tuple[str, list[dict[str, Any]]]] = ()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -110,6 +132,9 @@ def plot(hist: list[dict[str, Any]], png: Path, title: str, total_epochs: int | 
     ax.plot(ep, [h["val_acc"] for h in hist], "o-", ms=3, label="validation (plain crops)")
     if all("train_acc" in h for h in hist):
         ax.plot(ep, [h["train_acc"] for h in hist], "s--", ms=2, alpha=0.7, label="training (augmented views)")
+    for i, (label, ref) in enumerate(refs):
+        ax.plot([int(h["epoch"]) for h in ref], [h["val_acc"] for h in ref], "-", lw=1,
+                color=f"C{(i + 2) % 10}", alpha=0.8, label=f"validation: {label}")
     ax.set_xlabel("epoch")
     ax.set_ylabel("accuracy")
     if total_epochs:
@@ -132,12 +157,13 @@ def plot(hist: list[dict[str, Any]], png: Path, title: str, total_epochs: int | 
     plt.close(fig)
 
 
-def report(hist: list[dict[str, Any]], s: dict[str, Any], source: str, what: str, png: Path) -> str:
+def report(hist: list[dict[str, Any]], s: dict[str, Any], source: str, what: str, png: Path,
+           refs: list[tuple[str, dict[str, Any]]] = (), command: str = "") -> str:
     from ferry.hostinfo import hardware
 
     total = f" of {s['total_epochs']}" if s["total_epochs"] else ""
     L = [f"# Validation curve: {what}", "",
-         f"Read from the {source} by `python benchmarks/plot_curve.py {what}`; nothing recomputed. "
+         f"Read from the {source} by `{command or 'python benchmarks/plot_curve.py ' + what}`; nothing recomputed. "
          f"Plot: `{png.name}`. Host of this report (not necessarily of the training): {hardware().get('cpu', '?')}.",
          "", f"- epochs done: {s['epochs_done']}{total}",
          f"- best validation: {s['best_val']:.4f} at epoch {s['best_epoch']}; last: {s['last_val']:.4f}"]
@@ -149,6 +175,16 @@ def report(hist: list[dict[str, Any]], s: dict[str, Any], source: str, what: str
                  f"{s['epoch_s_max']:.0f}); {s['train_s'] / 3600:.2f} h of training so far")
     if s.get("left_s") is not None:
         L.append(f"- left at the median epoch's cost: {s['left_s'] / 3600:.1f} h")
+    if refs:
+        L += ["", f"Against other runs (validation, same slice), at this run's epoch {s['epochs_done']} and at their "
+                  "ends:", "", f"| run | its val at epoch {s['epochs_done']} | its best up to then | its best (epoch) "
+                  f"| its epochs | this run's best so far minus its best up to then |", "|---|---|---|---|---|---|"]
+        for label, c in refs:
+            at = f"{c['val_at']:.4f}" if c["val_at"] is not None else "— (shorter)"
+            upto = f"{c['best_upto']:.4f}" if c["best_upto"] is not None else "—"
+            diff = (f"{round((s['best_val'] - c['best_upto']) * 100, 2) + 0.0:+.2f} pt"  # + 0.0: no "-0.00"
+                    if c["best_upto"] is not None else "—")
+            L.append(f"| {label} | {at} | {upto} | {c['best_val']:.4f} ({c['best_epoch']}) | {c['epochs']} | {diff} |")
     L += ["", "| epoch | val acc | train acc | train loss | lr | s | img/s |", "|---|---|---|---|---|---|---|"]
 
     def f(h: dict, k: str, fmt: str) -> str:
@@ -167,20 +203,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=0, help="the schedule's length (for the x axis and time left)")
     ap.add_argument("--window", type=int, default=10, help="epochs of the recent-gain check (default 10)")
     ap.add_argument("--title", default="", help="plot title (default: the run's path)")
+    ap.add_argument("--against", action="append", default=[], metavar="RUN[=LABEL]",
+                    help="another run to draw and compare with (repeatable), read as RUN is")
     args = ap.parse_args(argv)
     if args.epochs < 0 or args.window < 1:
         print("plot_curve: --epochs must be >= 0 and --window >= 1", file=sys.stderr)
         return 2
     try:
         hist, source = read_history(args.run)
+        refs = [(label, read_history(run)[0]) for run, label in map(_against, args.against)]
     except CurveError as e:
         print(f"plot_curve: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)
     png, md = out.with_name(out.name + ".png"), out.with_name(out.name + ".md")
     s = summarise(hist, args.epochs or None, args.window)
-    plot(hist, png, args.title or args.run, args.epochs or None)
-    md.write_text(report(hist, s, source, args.run, png))
+    plot(hist, png, args.title or args.run, args.epochs or None, refs)
+    command = " ".join(["python benchmarks/plot_curve.py", args.run]
+                       + (["--epochs", str(args.epochs)] if args.epochs else [])
+                       + [f'--against {run}="{label}"' if label != run else f"--against {run}"
+                          for run, label in map(_against, args.against)] + ["--out", args.out])
+    md.write_text(report(hist, s, source, args.run, png, [(label, compare(hist, ref)) for label, ref in refs],
+                         command))
     print(json.dumps({"png": str(png), "md": str(md), **{k: v for k, v in s.items() if v is not None}}))
     return 0
 

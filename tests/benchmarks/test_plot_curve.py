@@ -51,6 +51,27 @@ def test_a_kept_states_folder_gives_its_curve_plot_and_report(tmp_path: Path, ca
     assert md.count("\n| ") == 14 + 1  # a row per epoch, plus the header
 
 
+def test_against_sets_other_runs_beside_it_at_the_same_epoch_and_at_their_ends(tmp_path: Path, capsys) -> None:
+    _resume_state(tmp_path / "long" / "work", _history(14))  # best .56 at 14
+    longer, shorter = tmp_path / "a.safetensors", tmp_path / "b.safetensors"
+    for ckpt, n in ((longer, 20), (shorter, 8)):
+        ckpt.write_bytes(b"w")
+        (tmp_path / f"{ckpt.name}.artifact.json").write_text(json.dumps({"metrics": {"history": _history(n)}}))
+    out = tmp_path / "curve"
+    assert pc.main([str(tmp_path / "long"), "--against", f"{longer}=w48, 20 epochs", "--against", str(shorter),
+                    "--out", str(out)]) == 0
+    md = (tmp_path / "curve.md").read_text()
+    # the 20-epoch run at epoch 14: .30 + .02 * 13 = .56, also its best up to then; its best .62 at epoch 17
+    rows = [line for line in md.splitlines() if line.startswith("| w48, 20 epochs |")]
+    assert rows == ["| w48, 20 epochs | 0.5600 | 0.5600 | 0.6200 (17) | 20 | +0.00 pt |"]
+    # the 8-epoch run ended before epoch 14: its best .56 (epoch 8) is also its best up to then
+    rows = [line for line in md.splitlines() if line.startswith(f"| {shorter} |")]
+    assert rows == [f"| {shorter} | — (shorter) | 0.5600 | 0.5600 (8) | 8 | +0.00 pt |"]
+    assert f'--against {longer}="w48, 20 epochs" --against {shorter}' in md
+    assert pc.main([str(tmp_path / "long"), "--against", str(tmp_path / "none"), "--out", str(out)]) == 2
+    assert "none: no such file or folder" in capsys.readouterr().err
+
+
 def test_a_finished_checkpoints_record_is_read_when_there_is_no_resume_state(tmp_path: Path) -> None:
     ckpt = tmp_path / "t.safetensors"
     ckpt.write_bytes(b"weights")
