@@ -112,5 +112,6 @@ def check(deadline: float | None, timed: list[float], recorded: list[float], *, 
         return
     why = (f"the deadline {clock(deadline)} has passed" if now >= deadline else
            f"by the median epoch ({need:.0f} s) it would end at {clock(ends)}, after the deadline {clock(deadline)}")
-    raise StopBy(f"{desc}: stopped before epoch {epoch + 1} of {epochs} at {clock(now)}: {why}; the state after "
-                 f"epoch {epoch} is in {where}: run the same command again to continue")
+    kept = (f"the state after epoch {epoch} is in {where}: run the same command again to continue" if epoch else
+            "no epoch had run, so there is no state: run the command again with a later deadline")
+    raise StopBy(f"{desc}: stopped before epoch {epoch + 1} of {epochs} at {clock(now)}: {why}; {kept}")

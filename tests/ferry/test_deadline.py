@@ -60,5 +60,7 @@ def test_check_starts_an_epoch_that_ends_by_the_deadline_and_stops_before_one_th
     assert "state after epoch 22 is in run/work" in msg and "run the same command again" in msg
     with pytest.raises(deadline.StopBy, match="has passed"):
         _check(NOW - 1, [])
+    with pytest.raises(deadline.StopBy, match="no epoch had run, so there is no state"):  # a fresh run, too late
+        deadline.check(NOW - 1, [], [], desc="teacher", epoch=0, epochs=300, where="run/work", now=NOW)
     with pytest.raises(deadline.StopBy):  # a resumed run: its recorded epochs plus the margin (330 s) do not fit
         _check(NOW + 320, [], [300])
