@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import statistics
 import sys
 from pathlib import Path
@@ -219,10 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     png, md = out.with_name(out.name + ".png"), out.with_name(out.name + ".md")
     s = summarise(hist, args.epochs or None, args.window)
     plot(hist, png, args.title or args.run, args.epochs or None, refs)
-    command = " ".join(["python benchmarks/plot_curve.py", args.run]
-                       + (["--epochs", str(args.epochs)] if args.epochs else [])
-                       + [f'--against {run}="{label}"' if label != run else f"--against {run}"
-                          for run, label in map(_against, args.against)] + ["--out", args.out])
+    command = shlex.join(["python", "benchmarks/plot_curve.py", *(sys.argv[1:] if argv is None else argv)])
     md.write_text(report(hist, s, source, args.run, png, [(label, compare(hist, ref)) for label, ref in refs],
                          command))
     print(json.dumps({"png": str(png), "md": str(md), **{k: v for k, v in s.items() if v is not None}}))

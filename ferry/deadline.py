@@ -47,7 +47,7 @@ def parse(text: str, now: float | None = None) -> float:
     if re.fullmatch(r"\d{9,}(\.\d+)?", s):  # epoch seconds, as the CLIs pass it on through the environment
         return float(s)
     m = _DURATION.fullmatch(s)
-    if m and s != "+" and any(m.groups()):
+    if m and any(m.groups()):
         h, mi, se = (float(g) if g else 0.0 for g in m.groups())
         return now + h * 3600 + mi * 60 + se
     m = re.fullmatch(r"(\d{1,2}):(\d{2})", s)
@@ -101,17 +101,18 @@ def next_epoch_s(timed: list[float], recorded: list[float]) -> float | None:
 
 
 def check(deadline: float | None, timed: list[float], recorded: list[float], *, desc: str, epoch: int, epochs: int,
-          where: str, now: float | None = None) -> None:
-    """Raise :class:`StopBy` when epoch ``epoch + 1`` would not end by ``deadline`` (or the deadline has passed)."""
+          where: str, now: float | None = None) -> str | None:
+    """Why epoch ``epoch + 1`` must not start (it would not end by ``deadline``, or the deadline has passed) — the
+    :class:`StopBy` message — or None when it may."""
     if deadline is None:
-        return
+        return None
     now = time.time() if now is None else now
     need = next_epoch_s(timed, recorded)
     ends = now + (need or 0.0)
     if now < deadline and ends <= deadline:
-        return
+        return None
     why = (f"the deadline {clock(deadline)} has passed" if now >= deadline else
            f"by the median epoch ({need:.0f} s) it would end at {clock(ends)}, after the deadline {clock(deadline)}")
     kept = (f"the state after epoch {epoch} is in {where}: run the same command again to continue" if epoch else
             "no epoch had run, so there is no state: run the command again with a later deadline")
-    raise StopBy(f"{desc}: stopped before epoch {epoch + 1} of {epochs} at {clock(now)}: {why}; {kept}")
+    return f"{desc}: stopped before epoch {epoch + 1} of {epochs} at {clock(now)}: {why}; {kept}"

@@ -513,13 +513,8 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
                      state.epoch, cfg.patience, state.best_acc, state.best_epoch)
             break
         if deadline is not None:  # rank 0 decides for every rank, so they stop together
-            why = None
-            if rank == 0:
-                try:
-                    stop_by.check(deadline, timed, [h["epoch_s"] for h in state.history], desc=desc,
-                                  epoch=state.epoch, epochs=cfg.epochs, where=str(work_dir))
-                except stop_by.StopBy as e:
-                    why = str(e)
+            why = stop_by.check(deadline, timed, [h["epoch_s"] for h in state.history], desc=desc,
+                                epoch=state.epoch, epochs=cfg.epochs, where=str(work_dir)) if rank == 0 else None
             if world > 1:
                 box = [why]
                 dist.broadcast_object_list(box, src=0)

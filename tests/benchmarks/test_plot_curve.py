@@ -67,7 +67,7 @@ def test_against_sets_other_runs_beside_it_at_the_same_epoch_and_at_their_ends(t
     # the 8-epoch run ended before epoch 14: its best .56 (epoch 8) is also its best up to then
     rows = [line for line in md.splitlines() if line.startswith(f"| {shorter} |")]
     assert rows == [f"| {shorter} | — (shorter) | 0.5600 | 0.5600 (8) | 8 | +0.00 pt |"]
-    assert f'--against {longer}="w48, 20 epochs" --against {shorter}' in md
+    assert f"--against '{longer}=w48, 20 epochs' --against {shorter}" in md  # the command as run, quoted
     assert pc.main([str(tmp_path / "long"), "--against", str(tmp_path / "none"), "--out", str(out)]) == 2
     assert "none: no such file or folder" in capsys.readouterr().err
 

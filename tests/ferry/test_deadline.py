@@ -45,22 +45,18 @@ def test_next_epoch_is_the_median_of_the_timed_epochs_else_the_recorded_ones_wit
     assert deadline.next_epoch_s([], []) is None
 
 
-def _check(at, timed, recorded=(), now=NOW):
-    deadline.check(at, list(timed), list(recorded), desc="teacher", epoch=22, epochs=300, where="run/work", now=now)
+def _check(at, timed, recorded=(), now=NOW, epoch=22):
+    return deadline.check(at, list(timed), list(recorded), desc="teacher", epoch=epoch, epochs=300,
+                          where="run/work", now=now)
 
 
 def test_check_starts_an_epoch_that_ends_by_the_deadline_and_stops_before_one_that_would_not():
-    _check(None, [300])  # no deadline: always
-    _check(NOW + 301, [300])
-    _check(NOW + 10, [])  # nothing timed yet: it starts (it cannot know)
-    with pytest.raises(deadline.StopBy) as e:
-        _check(NOW + 299, [300])
-    msg = str(e.value)
+    assert _check(None, [300]) is None  # no deadline: always
+    assert _check(NOW + 301, [300]) is None
+    assert _check(NOW + 10, []) is None  # nothing timed yet: it starts (it cannot know)
+    msg = _check(NOW + 299, [300])
     assert msg.startswith("teacher: stopped before epoch 23 of 300") and "median epoch (300 s)" in msg
     assert "state after epoch 22 is in run/work" in msg and "run the same command again" in msg
-    with pytest.raises(deadline.StopBy, match="has passed"):
-        _check(NOW - 1, [])
-    with pytest.raises(deadline.StopBy, match="no epoch had run, so there is no state"):  # a fresh run, too late
-        deadline.check(NOW - 1, [], [], desc="teacher", epoch=0, epochs=300, where="run/work", now=NOW)
-    with pytest.raises(deadline.StopBy):  # a resumed run: its recorded epochs plus the margin (330 s) do not fit
-        _check(NOW + 320, [], [300])
+    assert "has passed" in _check(NOW - 1, [])
+    assert "no epoch had run, so there is no state" in _check(NOW - 1, [], epoch=0)  # a fresh run, too late
+    assert _check(NOW + 320, [], [300]) is not None  # resumed: its recorded epoch plus the margin (330 s) won't fit
