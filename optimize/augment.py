@@ -5,6 +5,14 @@ The parameters of sample i in epoch e are a row of :func:`sample_params` drawn f
 same augmented face for the teacher (when its logits are cached) and for the student (when they are used).
 
 The paper's recipe: rotation, shift, zoom, horizontal flip, brightness/contrast, random erasing.
+
+The rows are bit-reproducible on every host: besides the generator they use only IEEE basic operations (+, -, x, /,
+and a correctly rounded square root), so a teacher-logit cache built on one CPU verifies on another. ``torch.exp``
+and ``torch.sqrt`` on CPU tensors are MKL VML calls whose bits depend on the CPU's code path (on the AVX-512 Xeon
+they misround ~1 % and ~0.6 % of float32 values, ``MKL_CBWR=COMPATIBLE`` or ``AVX2`` round others, and the committed
+cache, built on an AVX2 EPYC, did not verify there), so the rows use
+:func:`exp_exact` and :func:`sqrt_exact`; :data:`HOST_MATH` draws the rows as they were before 2026-12-22 (with the
+host's MKL), which only ``optimize.rekey`` needs.
 """
 
 from __future__ import annotations
@@ -15,7 +23,9 @@ import json
 import math
 import os
 from dataclasses import asdict, dataclass
+from typing import Callable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -140,12 +150,51 @@ def framing_samples(path: str) -> tuple[torch.Tensor, str]:
     return _parse_framing(raw, path), hashlib.sha256(raw).hexdigest()
 
 
+# exp by Cody-Waite reduction and a Taylor polynomial in float64 (fdlibm's split of ln 2; |r| <= ln2 / 2 so the
+# degree-13 remainder is < 1e-17): only multiplications, additions and an exact power-of-two scaling, so every
+# host computes the same bits (equal to float32-rounded math.exp on all of 1,000,000 values in the rows' range).
+_LN2_HI, _LN2_LO, _INV_LN2 = 6.93147180369123816490e-01, 1.90821492927058770002e-10, 1.44269504088896338700e+00
+_TAYLOR = tuple(1.0 / math.factorial(k) for k in range(14))
+
+
+def exp_exact(x: torch.Tensor) -> torch.Tensor:
+    """exp of a float32 tensor, the same bits on every CPU (see the module's note); |x| must be <= 80."""
+    d = x.detach().to("cpu", torch.float64)
+    if d.numel() and not bool((d.abs() <= 80).all()):
+        raise ValueError("exp_exact: arguments must be finite with |x| <= 80 (float32's range)")
+    k = torch.round(d * _INV_LN2)
+    r = (d - k * _LN2_HI) - k * _LN2_LO
+    poly = torch.full_like(r, _TAYLOR[-1])
+    for c in reversed(_TAYLOR[:-1]):
+        poly = poly * r + c
+    two_k = ((k.to(torch.int64) + 1023) << 52).view(torch.float64)  # 2**k, built from its bits
+    return (poly * two_k).to(torch.float32).to(x.device)
+
+
+def sqrt_exact(x: torch.Tensor) -> torch.Tensor:
+    """The correctly rounded square root of a float32 tensor, on every CPU: numpy's float64 sqrt is the IEEE
+    instruction, and float64 -> float32 rounding of it is exact rounding for float32 inputs (53 >= 2 x 24 + 2)."""
+    return torch.from_numpy(np.sqrt(x.detach().to("cpu", torch.float64).numpy())).to(torch.float32).to(x.device)
+
+
+@dataclass(frozen=True)
+class RowMath:
+    """The two non-basic operations of a parameter row (the erase box's aspect and sides)."""
+    exp: Callable[[torch.Tensor], torch.Tensor]
+    sqrt: Callable[[torch.Tensor], torch.Tensor]
+
+
+EXACT_MATH = RowMath(exp_exact, sqrt_exact)
+HOST_MATH = RowMath(torch.exp, torch.sqrt)  # the rows before 2026-12-22: this host's MKL VML, host-dependent bits
+
+
 def epoch_generator(seed: int, epoch: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
 
 
-def sample_params(n: int, cfg: AugConfig, gen: torch.Generator) -> torch.Tensor:
-    """(n, N_PARAMS) float32 parameter rows; identity rows when augmentation is disabled."""
+def sample_params(n: int, cfg: AugConfig, gen: torch.Generator, math_: RowMath = EXACT_MATH) -> torch.Tensor:
+    """(n, N_PARAMS) float32 parameter rows (the same bits on every host); identity rows when augmentation is
+    disabled. ``math_`` is for ``optimize.rekey`` alone (the host-dependent rows of old caches)."""
     u = torch.rand(n, N_PARAMS, generator=gen)
     p = torch.zeros(n, N_PARAMS)
     p[:, SCALE] = 1.0
@@ -165,9 +214,9 @@ def sample_params(n: int, cfg: AugConfig, gen: torch.Generator) -> torch.Tensor:
     p[:, CONTRAST] = 1 + (u[:, CONTRAST] * 2 - 1) * cfg.contrast
     erase = u[:, EFILL] < cfg.erase_p
     area = cfg.erase_area[0] + torch.rand(n, generator=gen) * (cfg.erase_area[1] - cfg.erase_area[0])
-    aspect = torch.exp((torch.rand(n, generator=gen) * 2 - 1) * math.log(2.0))
-    ew = torch.sqrt(area * aspect).clamp(max=0.9)
-    eh = torch.sqrt(area / aspect).clamp(max=0.9)
+    aspect = math_.exp((torch.rand(n, generator=gen) * 2 - 1) * math.log(2.0))
+    ew = math_.sqrt(area * aspect).clamp(max=0.9)
+    eh = math_.sqrt(area / aspect).clamp(max=0.9)
     p[:, EW] = torch.where(erase, ew, torch.zeros_like(ew))
     p[:, EH] = torch.where(erase, eh, torch.zeros_like(eh))
     p[:, EX] = u[:, EX] * (1 - p[:, EW])
@@ -207,6 +256,17 @@ def context(params: torch.Tensor, h: int, w: int) -> torch.Tensor:
     return torch.where(inside, grey.view(n, 1, 1, 1), bg).clamp_(0, 255)
 
 
+def erase_spans(params: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The erase box of each row as (N, h) rows and (N, w) columns of pixel centres inside it (the box is their
+    outer product; empty when the row erases nothing)."""
+    p = params
+    ys = (torch.arange(h, dtype=p.dtype, device=p.device) + 0.5) / h
+    xs = (torch.arange(w, dtype=p.dtype, device=p.device) + 0.5) / w
+    iny = (ys.view(1, h) >= p[:, EY:EY + 1]) & (ys.view(1, h) < p[:, EY:EY + 1] + p[:, EH:EH + 1])
+    inx = (xs.view(1, w) >= p[:, EX:EX + 1]) & (xs.view(1, w) < p[:, EX:EX + 1] + p[:, EW:EW + 1])
+    return iny, inx
+
+
 def apply(images: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
     """uint8 (N, H, W) and (N, N_PARAMS) -> float32 (N, 1, H, W) pixels in [0, 255] (before normalisation), on the
     images' device (the trainer's GPU, or the CPU)."""
@@ -235,10 +295,7 @@ def apply(images: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
     mean = x.mean(dim=(1, 2, 3), keepdim=True)
     x = (x - mean) * p[:, CONTRAST].view(n, 1, 1, 1) + mean + p[:, BRIGHT].view(n, 1, 1, 1)
     if torch.any(p[:, EW] > 0):
-        ys = (torch.arange(h, dtype=x.dtype, device=x.device) + 0.5) / h
-        xs = (torch.arange(w, dtype=x.dtype, device=x.device) + 0.5) / w
-        iny = (ys.view(1, h) >= p[:, EY:EY + 1]) & (ys.view(1, h) < p[:, EY:EY + 1] + p[:, EH:EH + 1])
-        inx = (xs.view(1, w) >= p[:, EX:EX + 1]) & (xs.view(1, w) < p[:, EX:EX + 1] + p[:, EW:EW + 1])
+        iny, inx = erase_spans(p, h, w)
         box = (iny.unsqueeze(2) & inx.unsqueeze(1)).unsqueeze(1)
         x = torch.where(box, p[:, EFILL].view(n, 1, 1, 1), x)
     return x.clamp_(0, 255)

@@ -387,16 +387,6 @@ def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_di
                             Path(d.cache_dir), d.cache_runner, d.loop.bf16)
     assert {f.parent.name for f in files} <= {Path(r).name for r in cache.roots}  # no stale member folder
     missing = cache.missing(remove=False)
-    if len(missing) == len(signal.members) * d.cache_epochs:  # nothing verifies: see whether the rows are why
-        from ferry.hostinfo import isa
-        from optimize.kd import _params, _rows_hash
-        from safetensors import safe_open
-        with safe_open(str(files[0]), framework="pt") as fh:
-            stored, n = fh.metadata().get("params_sha256"), fh.get_tensor("logits").shape[0]
-        if stored != _rows_hash(_params(n, d.aug, d.loop.seed, int(files[0].stem.split("_")[1]))):
-            pytest.skip("known bug (stop 39 notes): this host computes the context recipe's augmentation rows "
-                        f"bitwise differently from the host that built the committed cache (ISA here: "
-                        f"{' '.join(isa())}), so no committed file verifies here")
     assert len(signal.members) * d.cache_epochs - len(missing) == len(files)  # every committed file verifies
     assert all((REPO / f).is_file() for f in files)  # the check removed nothing
     members = {Path(r).name: m for r, m in zip(cache.roots, signal.members)}

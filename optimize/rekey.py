@@ -1,0 +1,260 @@
+"""Re-key a teacher-logit cache built before the augmentation rows were bit-reproducible (2026-12-22).
+
+Each cached epoch file stores the sha256 of the augmentation rows that made its logits, and a reader recomputes the
+rows and refuses a file whose hash differs (``optimize.kd``). Until 2026-12-22 the rows' erase boxes were drawn with
+``torch.exp`` and ``torch.sqrt``, which are MKL VML calls whose bits depend on the CPU's code path: a cache built on
+an AVX2 EPYC did not verify on an AVX-512 Xeon, and a distillation there would delete it and rebuild it for hours.
+The rows now use ``augment.exp_exact`` / ``sqrt_exact`` (the same bits everywhere), which differ from any host's MKL
+rows only in the erase box's four columns (EX, EY, EW, EH), by an ulp or two (this Xeon's: 264 of 25,523 rows of
+the release chain's epoch 0, at most 2 ulps).
+
+A file's logits stay valid when the **faces** its rows made are the faces the new rows make. Only the erase box
+depends on those columns, and it covers whole pixels (centres inside the box, at the member's input size, where its
+rows are applied), so the check is exact and cheap:
+
+- where this host reproduces the file's old rows (the builder's kind of CPU), the file's content hash is verified
+  with them and the old and new rows must erase the same pixels in every face;
+- elsewhere the builder's rows cannot be recomputed, so every face's erased pixels must stay the same while the
+  box's sides move by up to ``--ulps`` float32 ulps either way (MKL's high-accuracy exp and sqrt err by under an
+  ulp each, so the builder's sides lie within 2; the default window is 4, and this host's own MKL rows are checked
+  to lie inside it), and the file must match its lineage record (its sha256) and the rows hash the record names.
+
+The faces that fail the check (a box edge within the window of a pixel centre: 12 faces in 20 member-epochs at 48 x
+48 and 19 at 80 x 80 for the committed cache, +-4 ulps) get their logits recomputed by the recipe's teacher with the new rows; the other faces keep
+theirs. The file is then rewritten with the new rows' hashes, and its record says what was done (``metrics.rekey``:
+the old rows' hash, the check, the recomputed faces). A file that cannot be checked (its record, hashes or shape do
+not agree) is left as it is, and the cache recomputes it when read. ::
+
+    FER2013_DIR=../shared/data/fer2013 python -m optimize.rekey models/reference/logits \
+        --recipe recipes/fer2013_ens_context_long.toml          # --dry-run to only report
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from safetensors import safe_open
+
+from ferry.io import sha256_file
+from models.artifact import Artifact, ArtifactError
+from optimize import augment, kd
+
+log = logging.getLogger(__name__)
+
+ERASE_COLS = [augment.EX, augment.EY, augment.EW, augment.EH]
+
+
+class RekeyError(ValueError):
+    pass
+
+
+def aug_from_meta(d: dict[str, Any]) -> augment.AugConfig:
+    return augment.AugConfig(**{k: tuple(v) if k == "erase_area" else v for k, v in d.items()})
+
+
+def _nudge(x: torch.Tensor, ulps: int) -> torch.Tensor:
+    """x moved by ``ulps`` float32 steps (positive x only: the box's sides)."""
+    return (x.view(torch.int32) + ulps).view(torch.float32)
+
+
+def _shifted(ulps: int) -> augment.RowMath:
+    return augment.RowMath(augment.exp_exact, lambda t: _nudge(augment.sqrt_exact(t), ulps))
+
+
+def _ulp_distance(a: torch.Tensor, b: torch.Tensor) -> int:
+    return int((a.view(torch.int32).long() - b.view(torch.int32).long()).abs().max()) if a.numel() else 0
+
+
+@dataclasses.dataclass
+class EpochRows:
+    new: torch.Tensor  # the reproducible rows
+    host: torch.Tensor  # this host's MKL rows (the old code's, here)
+    lo: torch.Tensor  # the new rows drawn with the box's sides ``ulps`` float32 steps smaller ...
+    hi: torch.Tensor  # ... and larger (every other column the same)
+    host_ulps: int  # how far this host's MKL box sides lie from the reproducible ones
+    _unstable: dict[tuple[int, int], torch.Tensor] = dataclasses.field(default_factory=dict)
+
+    def unstable(self, h: int, w: int) -> torch.Tensor:
+        """Which faces (at a member's h x w, where its rows are applied) may erase other pixels when the box's sides
+        lie anywhere in the window. Each span is a pair of thresholds on pixel centres, ``c >= start`` and
+        ``c < start + side``. Float32 rounding is monotone, so start = u (1 - side) is smallest at the largest side
+        and largest at the smallest, and start + side lies between (smallest start + smallest side) and (largest
+        start + largest side); a threshold that agrees at both bounds agrees everywhere between."""
+        if (h, w) not in self._unstable:
+            bad = torch.zeros(len(self.new), dtype=torch.bool)
+            for start, side, k in ((augment.EX, augment.EW, w), (augment.EY, augment.EH, h)):
+                c = (torch.arange(k, dtype=torch.float32) + 0.5) / k  # as augment.erase_spans
+                s_min, s_max = self.hi[:, start:start + 1], self.lo[:, start:start + 1]
+                e_min = s_min + self.lo[:, side:side + 1]
+                e_max = s_max + self.hi[:, side:side + 1]
+                bad |= ((c >= s_min) != (c >= s_max)).any(1) | ((c < e_min) != (c < e_max)).any(1)
+            self._unstable[(h, w)] = bad & (self.new[:, augment.EW] > 0)
+        return self._unstable[(h, w)]
+
+
+def epoch_rows(n: int, aug: augment.AugConfig, seed: int, epoch: int, ulps: int) -> EpochRows:
+    gen = lambda: augment.epoch_generator(seed + kd.SEED_OFFSET, epoch)  # noqa: E731
+    new = augment.sample_params(n, aug, gen())
+    host = augment.sample_params(n, aug, gen(), augment.HOST_MATH)
+    others = [c for c in range(new.shape[1]) if c not in ERASE_COLS]
+    if not torch.equal(new[:, others], host[:, others]):  # only the box may differ, or this tool does not apply
+        raise RekeyError(f"epoch {epoch}: the rows differ outside the erase box's columns; not a rows-math change")
+    lo, hi = (augment.sample_params(n, aug, gen(), _shifted(j)) for j in (-ulps, ulps))
+    side = [augment.EW, augment.EH]
+    return EpochRows(new, host, lo, hi, _ulp_distance(new[:, side], host[:, side]))
+
+
+Recompute = Callable[[Path, torch.Tensor, torch.Tensor], torch.Tensor]  # (member dir, face indices, rows) -> logits
+
+
+def rekey_file(f: Path, rows: EpochRows, ulps: int, recompute: Recompute | None = None,
+               dry_run: bool = False) -> dict[str, Any]:
+    """Re-key one epoch file; returns {file, status, why, faces} (status: current, rekeyed, would-rekey or refused;
+    faces: the faces whose logits are recomputed)."""
+    out: dict[str, Any] = {"file": str(f), "faces": []}
+    with safe_open(str(f), framework="pt") as fh:
+        meta = fh.metadata() or {}
+        logits = fh.get_tensor("logits")
+    stored, new_hash, host_hash = meta.get("params_sha256"), kd._rows_hash(rows.new), kd._rows_hash(rows.host)
+    if stored == new_hash:
+        ok = meta.get("sha256") == kd._content_hash(rows.new, logits)
+        return out | {"status": "current" if ok else "refused", "why": "" if ok else "content hash does not match"}
+    try:
+        rec = Artifact.load(f, verify=True)
+    except ArtifactError as e:
+        return out | {"status": "refused", "why": f"lineage record: {e}"}
+    if rec.metrics.get("rows_sha256") != stored:
+        return out | {"status": "refused", "why": "its rows hash is not the one its record names"}
+    if logits.ndim != 2 or len(logits) != len(rows.new):
+        return out | {"status": "refused", "why": f"logits of shape {tuple(logits.shape)} for {len(rows.new)} rows"}
+    h, w = (int(v) for v in rec.preprocessing["size"])  # the member applies the rows at its own input size
+    if stored == host_hash:  # this host reproduces the old rows: verify exactly
+        if meta.get("sha256") != kd._content_hash(rows.host, logits):
+            return out | {"status": "refused", "why": "content hash does not match its rows"}
+        (a, b), (c, d) = augment.erase_spans(rows.host, h, w), augment.erase_spans(rows.new, h, w)
+        redo = (a != c).any(1) | (b != d).any(1)
+        how = "old rows reproduced on this host and compared with the new rows face by face"
+    else:
+        if rows.host_ulps > ulps:
+            return out | {"status": "refused", "why": f"this host's MKL box sides lie {rows.host_ulps} ulps from "
+                                                       f"the exact ones, outside the +-{ulps} window"}
+        redo = rows.unstable(h, w)
+        how = (f"old rows not reproducible here (another CPU's MKL); the faces that erase the same pixels at {h} x "
+               f"{w} while the box's sides move +-{ulps} ulps keep their logits (this host's MKL: {rows.host_ulps} "
+               f"ulps)")
+    idx = torch.nonzero(redo).flatten()
+    out["faces"] = idx.tolist()
+    if len(idx):
+        how += f"; {len(idx)} faces' logits recomputed with the new rows"
+        if recompute is None:
+            return out | {"status": "refused", "why": f"{len(idx)} faces erase other pixels under the new rows and "
+                                                       "need their logits recomputed: pass --recipe"}
+    if dry_run:
+        return out | {"status": "would-rekey", "why": how}
+    if len(idx):
+        logits = logits.clone()
+        logits[idx] = recompute(f.parent, idx, rows.new[idx]).to(logits.dtype)
+    kd.MemberLogits(f.parent, {})._write(f, rows.new, logits)
+    info = {"from_rows_sha256": stored, "how": how, "ulps": ulps, "recomputed_faces": idx.tolist(),
+            "by": "python -m optimize.rekey"}
+    dataclasses.replace(rec, sha256=sha256_file(f),
+                        metrics={**rec.metrics, "rows_sha256": new_hash, "rekey": info}).save()
+    return out | {"status": "rekeyed", "why": how}
+
+
+def rekey(cache_dir: Path, ulps: int = 4, recompute: Recompute | None = None,
+          dry_run: bool = False) -> list[dict[str, Any]]:
+    """Re-key every epoch file under ``cache_dir/members``; one result per file."""
+    members = sorted(p for p in (Path(cache_dir) / "members").glob("*") if (p / "meta.json").is_file())
+    if not members:
+        raise RekeyError(f"{cache_dir}: no members/<key>/meta.json; is it a teacher-logit cache (distill.cache_dir)?")
+    groups: dict[tuple, list[Path]] = {}  # the members of one cache share each epoch's rows: draw them once
+    for m in members:
+        meta = json.loads((m / "meta.json").read_text())
+        for f in sorted(m.glob("epoch_*.safetensors")):
+            epoch = int(f.stem.split("_")[1])
+            key = (json.dumps(meta["aug"], sort_keys=True), int(meta["seed"]), int(meta["n"]), epoch)
+            groups.setdefault(key, []).append(f)
+    results = []
+    for (aug, seed, n, epoch), files in sorted(groups.items(), key=lambda kv: kv[0][1:]):
+        rows = epoch_rows(n, aug_from_meta(json.loads(aug)), seed, epoch, ulps)
+        for f in files:
+            r = rekey_file(f, rows, ulps, recompute, dry_run)
+            log.info("rekey: %s: %s%s", f, r["status"], f" ({r['why']})" if r["status"] == "refused" else "")
+            results.append(r)
+    return results
+
+
+def recipe_recompute(recipe: str | Path, data: str | None = None, threads: int = 0) -> Recompute:
+    """Recompute faces' logits with the teacher of ``recipe`` (its distill stage: the ensemble card, TTA, runner)
+    on its faces; a member folder whose meta names another member, faces or runner is refused."""
+    from ferry.splits import prepare_source
+    from optimize.distill import teacher_signal
+    from pipeline import run as pipeline
+
+    r = pipeline.load_recipe(recipe)
+    d = (r.with_data(data) if data else r).distill
+    signal = teacher_signal(None if d.teacher else r.teacher_checkpoint or None, d)
+    source = prepare_source(d.data).train_x
+    src_hash = kd.source_hash(source)
+    runners: dict[str, kd._Runner] = {}
+
+    def fn(member_dir: Path, idx: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        meta = json.loads((member_dir / "meta.json").read_text())
+        if meta["source_hash"] != src_hash:
+            raise RekeyError(f"{member_dir}: its faces (source_hash {meta['source_hash'][:12]}…) are not {recipe}'s "
+                             f"({src_hash[:12]}…); point --data or FER2013_DIR at the cache's dataset")
+        for m, t in zip(signal.members, signal.tta):
+            if m.sha256 == meta["member"] and t == meta["tta"]:
+                break
+        else:
+            raise RekeyError(f"{member_dir}: member {meta['name']} (tta {meta['tta']}) is not in {recipe}'s teacher")
+        runner, bf16 = meta["runner"].split("-")[0], meta["runner"].endswith("-bf16")
+        if "@" in meta["runner"] or runner not in kd.RUNNERS:
+            raise RekeyError(f"{member_dir}: runner {meta['runner']} cannot be rerun on this CPU")
+        if member_dir.name not in runners:
+            runners[member_dir.name] = kd._Runner(m, t, runner, bf16, member_dir.parent.parent / "onnx", threads)
+        return runners[member_dir.name].logits(source[idx.numpy()], rows)
+
+    return fn
+
+
+def main(argv: list[str] | None = None) -> int:
+    from ferry import config as cfgio
+
+    ap = argparse.ArgumentParser(prog="python -m optimize.rekey", description=__doc__.splitlines()[0])
+    ap.add_argument("cache_dir", type=Path, help="a teacher-logit cache, e.g. models/reference/logits")
+    ap.add_argument("--ulps", type=int, default=4, help="how far (float32 steps) the old rows' box sides may lie "
+                                                          "from the exact ones (MKL's exp and sqrt: within 1 each)")
+    ap.add_argument("--recipe", help="the recipe whose distill stage built the cache (its teacher recomputes the "
+                                     "few faces whose erased pixels may differ)")
+    ap.add_argument("--data", help="FER2013 folder or CSV of the recipe (default: $FER2013_DIR)")
+    ap.add_argument("--dry-run", action="store_true", help="report what would be re-keyed; change nothing")
+    args = ap.parse_args(argv)
+    cfgio.setup_logging()
+    if not 1 <= args.ulps <= 1 << 20:
+        ap.error("--ulps must be in [1, 2**20]")
+    try:
+        recompute = recipe_recompute(args.recipe, args.data) if args.recipe else None
+        results = rekey(args.cache_dir, args.ulps, recompute, args.dry_run)
+    except (RekeyError, ValueError, OSError) as e:
+        log.error("rekey: %s", e)
+        return 2
+    counts: dict[str, int] = {}
+    for r in results:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    faces = sum(len(r["faces"]) for r in results if r["status"] in ("rekeyed", "would-rekey"))
+    print(f"rekey {args.cache_dir}: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+          + f"; {faces} faces' logits {'to be ' if args.dry_run else ''}recomputed, the rest kept")
+    return 1 if counts.get("refused") else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
