@@ -82,7 +82,9 @@ class LoopConfig:
     mixup_alpha: float = 0.0
     cutmix_alpha: float = 0.0
     mix_p: float = 1.0
-    bf16: bool = False  # autocast to bfloat16 on CPU (2.4-2.7x faster with AMX-BF16; slower without bf16 units)
+    # bf16 autocast: 2.4-2.7x faster on a CPU with AMX-BF16, ~3x slower on one without (emulated), and the GPU's
+    # usual mode. "auto" is resolved when the config is built: true on a CUDA device or an AMX-BF16 CPU, else false.
+    bf16: bool | str = False
     threads: int = 0  # torch intra-op threads; 0 = leave torch's default
     seed: int = 0
     device: str = "auto"  # "auto" (CUDA when torch.cuda.is_available(), else the CPU) | "cpu" | "cuda"
@@ -110,8 +112,19 @@ class LoopConfig:
             errs.append(f"label_smoothing must be in [0, 1), got {self.label_smoothing}")
         if self.device not in DEVICES:
             errs.append(f"device must be one of {list(DEVICES)}, got {self.device!r}")
+        if self.bf16 == "auto" and not errs:
+            object.__setattr__(self, "bf16", bf16_auto(self.device))
+        elif not isinstance(self.bf16, bool):
+            errs.append(f"bf16 must be true, false or \"auto\", got {self.bf16!r}")
         if errs:
             raise ValueError("LoopConfig: " + "; ".join(errs))
+
+
+def bf16_auto(device: str = "auto", flags: list[str] | None = None) -> bool:
+    """``loop.bf16 = "auto"``: bf16 where it pays — on a CUDA device (``device`` "cuda", or "auto" with a GPU
+    visible) or a CPU with AMX-BF16 (``ferry.hostinfo.bf16_pays``); fp32 elsewhere."""
+    on_gpu = device == "cuda" or (device == "auto" and torch.cuda.is_available())
+    return bool(on_gpu or (bf16_pays() if flags is None else bf16_pays(flags)))
 
 
 @dataclass
@@ -470,8 +483,8 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
         log.info("%s: training on %s (%s)", desc, device, torch.cuda.get_device_name(device))
     elif cfg.bf16 and rank == 0 and not bf16_pays():
         log.warning("%s: loop.bf16 = true on a CPU without AMX-BF16 (ISA: %s): bf16 autocast is slower than fp32 "
-                    "here; it is a per-host switch outside the resume fingerprint, so set loop.bf16 = false "
-                    "(e.g. nox -s distill -- --set distill.loop.bf16=false) and resume", desc, " ".join(isa()) or "unknown")
+                    "here; it is a per-host switch outside the resume fingerprint, so set loop.bf16 = \"auto\" or "
+                    "false (e.g. nox -s distill -- --set distill.loop.bf16=false) and resume", desc, " ".join(isa()) or "unknown")
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]

@@ -369,6 +369,26 @@ def test_frame_context_fills_only_what_lies_outside_the_face() -> None:
         replace(base, context_p=1.5)
 
 
+def test_bf16_auto_is_resolved_per_host_when_the_config_is_built(monkeypatch: pytest.MonkeyPatch) -> None:
+    from ferry import config as cfgio
+
+    assert trainer.bf16_auto("cpu", ["avx2", "fma"]) is False
+    assert trainer.bf16_auto("cpu", ["avx512f", "avx512_bf16"]) is False  # bf16 instructions without AMX: slow
+    assert trainer.bf16_auto("cpu", ["avx512f", "amx_bf16"]) is True
+    assert trainer.bf16_auto("cuda", ["avx2"]) is True
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert trainer.bf16_auto("auto", ["avx2"]) is True and trainer.bf16_auto("cpu", ["avx2"]) is False
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for amx in (False, True):
+        monkeypatch.setattr(trainer, "bf16_pays", lambda amx=amx: amx)
+        cfg = cfgio.from_dict(trainer.LoopConfig, cfgio.apply_overrides({}, ["bf16=auto"]))
+        assert cfg.bf16 is amx  # a bool from here on: records, cache keys and autocast see what was resolved
+        assert replace(cfg, lr=1e-4).bf16 is amx
+    assert cfgio.from_dict(trainer.LoopConfig, {"bf16": True}).bf16 is True
+    with pytest.raises(cfgio.ConfigError, match='true, false or "auto"'):
+        cfgio.from_dict(trainer.LoopConfig, {"bf16": "yes"})
+
+
 def test_resume_ignores_execution_only_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                  caplog: pytest.LogCaptureFixture) -> None:
     """A run started with bf16 on an AMX host resumes in fp32 with other threads elsewhere (same recipe); bf16 on a
