@@ -18,7 +18,8 @@ signal is combined when read:
 A cached epoch is built once (resumable per epoch and member) and verified when read: the hash of its augmentation
 rows must equal the recomputed rows', its logits must be finite and of the right shape, and its content hash must
 match; a file that fails is recomputed. The rows are the same bits on every CPU (``augment.exp_exact``), so a cache
-built on one host verifies on another; files from before that (2026-12-22) are carried over by ``optimize.rekey``.
+built on one host verifies on another; files from before that (2026-12-22) are carried over by
+``python -m pipeline.rekey`` (``optimize.rekey``).
 Under ``torchrun --nproc_per_node N`` the ranks shard the faces of each epoch and rank 0 joins the shards, so a user
 with a large backbone builds the cache on more cores or machines.
 
@@ -291,7 +292,7 @@ class MemberLogits:
                 logits = fh.get_tensor("logits")
             if meta.get("params_sha256") != _rows_hash(params):
                 why = ("its augmentation rows are not this epoch's (built before the rows were bit-reproducible, "
-                       "2026-12-22? `python -m optimize.rekey CACHE_DIR --recipe RECIPE` keeps its logits)")
+                       "2026-12-22? `python -m pipeline.rekey CACHE_DIR --recipe RECIPE` keeps its logits)")
             elif logits.ndim != 2 or len(logits) != self.meta["n"] or not bool(torch.isfinite(logits).all()):
                 why = f"its logits have shape {tuple(logits.shape)} or are not finite"
             elif meta.get("sha256") != _content_hash(params, logits):

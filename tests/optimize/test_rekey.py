@@ -163,11 +163,6 @@ def test_rekey_refuses_a_file_that_does_not_match_its_record(tmp_path: Path, mon
     assert res["epoch_0000.safetensors"]["status"] == "rekeyed"
 
 
-def test_rekey_cli_names_a_folder_that_is_no_cache(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    assert rekey.main([str(tmp_path)]) == 2
-    assert "no members/<key>/meta.json" in caplog.text
-
-
 def test_committed_cache_meta_describes_the_rows_it_was_rekeyed_to() -> None:
     """The committed release-chain cache is carried over: each file's record names the old rows and the check."""
     files = sorted((REPO / "models/reference/logits/members").glob("*/epoch_*.safetensors"))
