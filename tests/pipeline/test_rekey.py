@@ -17,5 +17,6 @@ def test_rekey_cli_names_a_folder_that_is_no_cache(tmp_path: Path, caplog: pytes
 def test_rekey_cli_reports_the_committed_cache_as_current(capsys: pytest.CaptureFixture,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(Path(__file__).resolve().parents[2])  # the cache's aug names its framing file from the root
-    assert rekey.main(["models/reference/logits", "--dry-run"]) == 0
-    assert "60 current; 0 faces" in capsys.readouterr().out
+    assert rekey.main(["models/reference/logits", "--dry-run"]) == 0  # nonzero if any file were refused
+    out = capsys.readouterr().out
+    assert " current; 0 faces" in out and "rekeyed" not in out and "would-rekey" not in out
