@@ -256,12 +256,16 @@ def context(params: torch.Tensor, h: int, w: int) -> torch.Tensor:
     return torch.where(inside, grey.view(n, 1, 1, 1), bg).clamp_(0, 255)
 
 
+def pixel_centres(k: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> torch.Tensor:
+    """The k pixel centres of a side in [0, 1] coordinates, where the erase box's thresholds are compared."""
+    return (torch.arange(k, dtype=dtype, device=device) + 0.5) / k
+
+
 def erase_spans(params: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The erase box of each row as (N, h) rows and (N, w) columns of pixel centres inside it (the box is their
     outer product; empty when the row erases nothing)."""
     p = params
-    ys = (torch.arange(h, dtype=p.dtype, device=p.device) + 0.5) / h
-    xs = (torch.arange(w, dtype=p.dtype, device=p.device) + 0.5) / w
+    ys, xs = pixel_centres(h, p.dtype, p.device), pixel_centres(w, p.dtype, p.device)
     iny = (ys.view(1, h) >= p[:, EY:EY + 1]) & (ys.view(1, h) < p[:, EY:EY + 1] + p[:, EH:EH + 1])
     inx = (xs.view(1, w) >= p[:, EX:EX + 1]) & (xs.view(1, w) < p[:, EX:EX + 1] + p[:, EW:EW + 1])
     return iny, inx

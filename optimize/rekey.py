@@ -90,7 +90,7 @@ class EpochRows:
         if (h, w) not in self._unstable:
             bad = torch.zeros(len(self.new), dtype=torch.bool)
             for start, side, k in ((augment.EX, augment.EW, w), (augment.EY, augment.EH, h)):
-                c = (torch.arange(k, dtype=torch.float32) + 0.5) / k  # as augment.erase_spans
+                c = augment.pixel_centres(k)
                 s_min, s_max = self.hi[:, start:start + 1], self.lo[:, start:start + 1]
                 e_min = s_min + self.lo[:, side:side + 1]
                 e_max = s_max + self.hi[:, side:side + 1]
