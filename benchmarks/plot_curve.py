@@ -11,7 +11,8 @@ holding one, e.g. a state kept by ``python -m optimize.state keep``) or a finish
 axis) and ``<out>.md`` (how far the run got, the best epoch, the gain of the last epochs, the cost per epoch, a
 projection of the time left at the median epoch's cost, and every epoch's row). ``--against RUN[=LABEL]`` (repeatable)
 draws other runs' validation curves beside it (e.g. the shorter schedule it is meant to beat) and sets them side by
-side at the same epoch and at their ends.
+side at the same epoch and at their ends; with ``--epochs``, also at the same point of their own schedules (the same
+fraction done, so the same learning rate under cosine), where a short run is fairly compared with a long one.
 """
 
 from __future__ import annotations
@@ -75,6 +76,20 @@ def read_history(path: str | Path) -> tuple[list[dict[str, Any]], str]:
                      "history; give a run's work/resume.safetensors, the folder that holds it, or a checkpoint")
 
 
+def schedule_length(path: str | Path) -> int | None:
+    """The epochs a run was set to (its record's ``config.loop.epochs``), or None when no record says so."""
+    path = Path(path)
+    resume = _resume_file(path) if path.exists() else None
+    record = Path(str(resume if resume is not None else path) + ".artifact.json")
+    if path.name.endswith(".artifact.json"):
+        record = path
+    try:
+        epochs = json.loads(record.read_text())["config"]["loop"]["epochs"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return epochs if isinstance(epochs, int) and not isinstance(epochs, bool) and epochs > 0 else None
+
+
 def _checked(hist: list, where: Path) -> list[dict[str, Any]]:
     need = ("epoch", "val_acc")
     if not hist or not all(isinstance(h, dict) and all(k in h for k in need) for h in hist):
@@ -103,16 +118,28 @@ def summarise(hist: list[dict[str, Any]], total_epochs: int | None = None, windo
     return out
 
 
-def compare(hist: list[dict[str, Any]], ref: list[dict[str, Any]]) -> dict[str, Any]:
+def compare(hist: list[dict[str, Any]], ref: list[dict[str, Any]], total_epochs: int | None = None,
+            ref_total: int | None = None) -> dict[str, Any]:
     """A reference run against this one: its validation at this run's last epoch (when it got that far), its best
-    up to that epoch, and its best and length overall."""
+    up to that epoch, and its best and length overall; given this run's schedule length, also its best up to the
+    same fraction of its own schedule (``ref_total`` epochs, default the epochs it ran)."""
     done = int(hist[-1]["epoch"])
     upto = [float(h["val_acc"]) for h in ref if int(h["epoch"]) <= done]
     at = [float(h["val_acc"]) for h in ref if int(h["epoch"]) == done]
     vals = [float(h["val_acc"]) for h in ref]
     best_i = max(range(len(vals)), key=vals.__getitem__)
-    return {"epochs": int(ref[-1]["epoch"]), "best_val": vals[best_i], "best_epoch": int(ref[best_i]["epoch"]),
-            "val_at": at[0] if at else None, "best_upto": max(upto) if upto else None, "at_epoch": done}
+    out = {"epochs": int(ref[-1]["epoch"]), "best_val": vals[best_i], "best_epoch": int(ref[best_i]["epoch"]),
+           "val_at": at[0] if at else None, "best_upto": max(upto) if upto else None, "at_epoch": done}
+    if total_epochs:
+        # The same point of the schedule: a cosine (or any length-scaled) schedule's learning rate follows the
+        # fraction of it done, not the epoch, so a long run at its epoch 85 of 300 sits where an 80-epoch run sat at
+        # its epoch 23. The reference's schedule is the epochs it ran (its record's loop.epochs when it has one).
+        ref_total = ref_total or out["epochs"]
+        k = min(max(1, round(done / total_epochs * ref_total)), ref_total)
+        upto_k = [float(h["val_acc"]) for h in ref if int(h["epoch"]) <= k]
+        out.update(same_point_epoch=k, ref_total=ref_total, best_upto_same_point=max(upto_k) if upto_k else None,
+                   lr_at_same_point=next((float(h["lr"]) for h in ref if int(h["epoch"]) == k and "lr" in h), None))
+    return out
 
 
 def _against(spec: str) -> tuple[str, str]:
@@ -122,7 +149,9 @@ def _against(spec: str) -> tuple[str, str]:
 
 
 def plot(hist: list[dict[str, Any]], png: Path, title: str, total_epochs: int | None = None,
-         refs: list[tuple[str, list[dict[str, Any]]]] = ()) -> None:
+         refs: list[tuple[str, list[dict[str, Any]], int | None]] = ()) -> None:
+    """The validation (and training) curve, the learning rate, and each reference run's validation curve at its
+    epochs and, given this run's length, dotted, stretched to it (the same point of the schedule at the same x)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,9 +162,14 @@ def plot(hist: list[dict[str, Any]], png: Path, title: str, total_epochs: int | 
     ax.plot(ep, [h["val_acc"] for h in hist], "o-", ms=3, label="validation (plain crops)")
     if all("train_acc" in h for h in hist):
         ax.plot(ep, [h["train_acc"] for h in hist], "s--", ms=2, alpha=0.7, label="training (augmented views)")
-    for i, (label, ref) in enumerate(refs):
-        ax.plot([int(h["epoch"]) for h in ref], [h["val_acc"] for h in ref], "-", lw=1,
+    for i, (label, ref, ref_total) in enumerate(refs):
+        ref_ep = [int(h["epoch"]) for h in ref]
+        ax.plot(ref_ep, [h["val_acc"] for h in ref], "-", lw=1,
                 color=f"C{(i + 2) % 10}", alpha=0.8, label=f"validation: {label}")
+        if total_epochs:
+            n = ref_total or ref_ep[-1]
+            ax.plot([e * total_epochs / n for e in ref_ep], [h["val_acc"] for h in ref], ":", lw=1,
+                    color=f"C{(i + 2) % 10}", alpha=0.8, label=f"validation: {label}, stretched to {total_epochs}")
     ax.set_xlabel("epoch")
     ax.set_ylabel("accuracy")
     if total_epochs:
@@ -186,6 +220,21 @@ def report(hist: list[dict[str, Any]], s: dict[str, Any], source: str, what: str
             diff = (f"{round((s['best_val'] - c['best_upto']) * 100, 2) + 0.0:+.2f} pt"  # + 0.0: no "-0.00"
                     if c["best_upto"] is not None else "—")
             L.append(f"| {label} | {at} | {upto} | {c['best_val']:.4f} ({c['best_epoch']}) | {c['epochs']} | {diff} |")
+    same = [(label, c) for label, c in refs if c.get("same_point_epoch")]
+    if same and s["total_epochs"]:
+        lr = hist[-1].get("lr")
+        L += ["", f"At the same point of the schedule ({s['epochs_done']} of {s['total_epochs']} epochs = "
+                  f"{s['epochs_done'] / s['total_epochs']:.0%} done{f', lr {lr:.2e}' if lr is not None else ''}): a "
+                  "schedule scaled to its length (cosine) sets the learning rate by the fraction done, so this is "
+                  "where a shorter run stood at the same learning rate:", "",
+              "| run | its epoch at the same point | its lr there | its best up to then | "
+              "this run's best so far minus it |", "|---|---|---|---|---|"]
+        for label, c in same:
+            b = c["best_upto_same_point"]
+            lr_k = f"{c['lr_at_same_point']:.2e}" if c["lr_at_same_point"] is not None else "—"
+            diff = f"{round((s['best_val'] - b) * 100, 2) + 0.0:+.2f} pt" if b is not None else "—"
+            L.append(f"| {label} | {c['same_point_epoch']} of {c['ref_total']} | {lr_k} | "
+                     f"{f'{b:.4f}' if b is not None else '—'} | {diff} |")
     L += ["", "| epoch | val acc | train acc | train loss | lr | s | img/s |", "|---|---|---|---|---|---|---|"]
 
     def f(h: dict, k: str, fmt: str) -> str:
@@ -212,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         hist, source = read_history(args.run)
-        refs = [(label, read_history(run)[0]) for run, label in map(_against, args.against)]
+        refs = [(label, read_history(run)[0], schedule_length(run)) for run, label in map(_against, args.against)]
     except CurveError as e:
         print(f"plot_curve: {e}", file=sys.stderr)
         return 2
@@ -221,8 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     s = summarise(hist, args.epochs or None, args.window)
     plot(hist, png, args.title or args.run, args.epochs or None, refs)
     command = shlex.join(["python", "benchmarks/plot_curve.py", *(sys.argv[1:] if argv is None else argv)])
-    md.write_text(report(hist, s, source, args.run, png, [(label, compare(hist, ref)) for label, ref in refs],
-                         command))
+    compared = [(label, compare(hist, ref, args.epochs or None, n)) for label, ref, n in refs]
+    md.write_text(report(hist, s, source, args.run, png, compared, command))
     print(json.dumps({"png": str(png), "md": str(md), **{k: v for k, v in s.items() if v is not None}}))
     return 0
 

@@ -72,6 +72,31 @@ def test_against_sets_other_runs_beside_it_at_the_same_epoch_and_at_their_ends(t
     assert "none: no such file or folder" in capsys.readouterr().err
 
 
+def test_with_the_schedules_length_other_runs_are_set_beside_it_at_the_same_point_of_their_schedules(
+        tmp_path: Path) -> None:
+    # this run: 14 of 40 epochs done (35 %); best .56. The other: 20 epochs by its record's loop.epochs, so the same
+    # point is its epoch round(.35 * 20) = 7, where its best was .30 + .02 * 6 = .42 and its lr 7e-4 (rows set below)
+    _resume_state(tmp_path / "long" / "work", _history(14))
+    ckpt = tmp_path / "short.safetensors"
+    ckpt.write_bytes(b"w")
+    ref = [dict(h, lr=1e-4 * h["epoch"]) for h in _history(20)]
+    (tmp_path / "short.safetensors.artifact.json").write_text(
+        json.dumps({"config": {"loop": {"epochs": 20}}, "metrics": {"history": ref}}))
+    assert pc.schedule_length(ckpt) == 20 and pc.schedule_length(tmp_path / "long") is None
+    assert pc.main([str(tmp_path / "long"), "--epochs", "40", "--against", f"{ckpt}=short", "--out",
+                    str(tmp_path / "c")]) == 0
+    md = (tmp_path / "c.md").read_text()
+    assert "(14 of 40 epochs = 35% done, lr 1.00e-03)" in md
+    rows = [r for r in md.splitlines() if r.startswith("| short | 7")]
+    assert rows == ["| short | 7 of 20 | 7.00e-04 | 0.4200 | +14.00 pt |"]
+    # a record that names no schedule: the epochs it ran are its schedule (20 here, the same point again epoch 7)
+    (tmp_path / "short.safetensors.artifact.json").write_text(json.dumps({"metrics": {"history": ref}}))
+    assert pc.compare(_history(14), ref, 40)["same_point_epoch"] == 7
+    # without --epochs there is no schedule to set it against: no such table
+    assert pc.main([str(tmp_path / "long"), "--against", f"{ckpt}=short", "--out", str(tmp_path / "d")]) == 0
+    assert "same point of the schedule" not in (tmp_path / "d.md").read_text()
+
+
 def test_a_finished_checkpoints_record_is_read_when_there_is_no_resume_state(tmp_path: Path) -> None:
     ckpt = tmp_path / "t.safetensors"
     ckpt.write_bytes(b"weights")
