@@ -23,7 +23,8 @@ The faces that fail the check (a box edge within the window of a pixel centre: 1
 48 and 19 at 80 x 80 for the committed cache, +-4 ulps) get their logits recomputed by the recipe's teacher with the
 new rows; the other faces keep theirs. The file is then rewritten with the new rows' hashes, and its record says
 what was done (``metrics.rekey``: the old rows' hash, the check, the recomputed faces). A file that cannot be checked
-(its record, hashes or shape do not agree) is left as it is, and the cache recomputes it when read. ::
+(its record, hashes or shape do not agree) is left as it is, and the cache recomputes it when read. A file and its
+record are replaced together: a rekey killed between the two is finished by the next run (status ``finished``). ::
 
     FER2013_DIR=../shared/data/fer2013 python -m pipeline.rekey models/reference/logits \
         --recipe recipes/fer2013_ens_context_long.toml          # --dry-run to only report
@@ -36,14 +37,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Any, Callable
 
 import torch
 from safetensors import safe_open
 
-from ferry.io import sha256_file
-from models.artifact import Artifact, ArtifactError
+from ferry.io import sha256_file, write_json_atomic
+from models.artifact import Artifact, ArtifactError, record_path_for
 from optimize import augment, kd
 
 log = logging.getLogger(__name__)
@@ -116,16 +118,17 @@ Recompute = Callable[[Path, torch.Tensor, torch.Tensor], torch.Tensor]  # (membe
 
 def rekey_file(f: Path, rows: EpochRows, ulps: int, recompute: Recompute | None = None,
                dry_run: bool = False) -> dict[str, Any]:
-    """Re-key one epoch file; returns {file, status, why, faces} (status: current, rekeyed, would-rekey or refused;
-    faces: the faces whose logits are recomputed)."""
+    """Re-key one epoch file; returns {file, status, why, faces} (status: current, rekeyed, would-rekey, finished
+    (an interrupted rekey completed), would-finish or refused; faces: the faces whose logits are recomputed)."""
     out: dict[str, Any] = {"file": str(f), "faces": []}
     with safe_open(str(f), framework="pt") as fh:
         meta = fh.metadata() or {}
         logits = fh.get_tensor("logits")
     stored, new_hash, host_hash = meta.get("params_sha256"), kd._rows_hash(rows.new), kd._rows_hash(rows.host)
     if stored == new_hash:
-        ok = meta.get("sha256") == kd._content_hash(rows.new, logits)
-        return out | {"status": "current" if ok else "refused", "why": "" if ok else "content hash does not match"}
+        if meta.get("sha256") != kd._content_hash(rows.new, logits):
+            return out | {"status": "refused", "why": "content hash does not match"}
+        return out | _record_current(f, new_hash, dry_run)
     try:
         rec = Artifact.load(f, verify=True)
     except ArtifactError as e:
@@ -161,12 +164,55 @@ def rekey_file(f: Path, rows: EpochRows, ulps: int, recompute: Recompute | None 
     if len(idx):
         logits = logits.clone()
         logits[idx] = recompute(f.parent, idx, rows.new[idx]).to(logits.dtype)
-    kd.MemberLogits(f.parent, {})._write(f, rows.new, logits)
+    # The file and its record change together or not at all: both are written beside their places first (the new
+    # record to <record>.rekey), then the file and the record are renamed into place. A crash between the two
+    # renames leaves the new file with its new record pending, which the next run renames into place
+    # (_record_current); a crash before them leaves the old file and record, which the next run re-keys again.
+    new_file, pending = _staged(f), _pending(f)
+    kd.MemberLogits(f.parent, {})._write(new_file, rows.new, logits)
     info = {"from_rows_sha256": stored, "how": how, "ulps": ulps, "recomputed_faces": idx.tolist(),
             "by": "python -m pipeline.rekey"}
-    dataclasses.replace(rec, sha256=sha256_file(f),
-                        metrics={**rec.metrics, "rows_sha256": new_hash, "rekey": info}).save()
+    new_rec = dataclasses.replace(rec, sha256=sha256_file(new_file),
+                                  metrics={**rec.metrics, "rows_sha256": new_hash, "rekey": info})
+    write_json_atomic(pending, new_rec.to_json())
+    os.replace(new_file, f)
+    os.replace(pending, rec.record_path)
     return out | {"status": "rekeyed", "why": how}
+
+
+def _staged(f: Path) -> Path:
+    return f.with_name(f.name + ".rekey")  # not an epoch_*.safetensors: the cache never reads it
+
+
+def _pending(f: Path) -> Path:
+    return Path(str(record_path_for(f)) + ".rekey")
+
+
+def _record_current(f: Path, new_hash: str, dry_run: bool) -> dict[str, Any]:
+    """A file already under the new rows: current when its record agrees; when a rekey stopped between renaming the
+    file and its record, the pending record is renamed into place; any other record is refused."""
+    try:
+        rec = Artifact.load(f, verify=True)
+        if rec.metrics.get("rows_sha256") == new_hash:
+            _staged(f).unlink(missing_ok=True)
+            _pending(f).unlink(missing_ok=True)
+            return {"status": "current", "why": ""}
+        why = "its record names other rows than the file's"
+    except ArtifactError as e:
+        why = f"lineage record: {e}"
+    pending = _pending(f)
+    try:
+        done = json.loads(pending.read_text())
+        finishes = (done["path"] == f.name and done["sha256"] == sha256_file(f)
+                    and done["metrics"]["rows_sha256"] == new_hash)
+    except (OSError, ValueError, KeyError, TypeError):
+        finishes = False
+    if not finishes:
+        return {"status": "refused", "why": f"the file is under the new rows but {why}"}
+    if not dry_run:
+        os.replace(pending, record_path_for(f))
+    return {"status": "would-finish" if dry_run else "finished",
+            "why": "an interrupted rekey: the file was in place, its pending record is now"}
 
 
 def rekey(cache_dir: Path, ulps: int = 4, recompute: Recompute | None = None,

@@ -16,7 +16,7 @@ import torch
 
 from ferry_robot.preprocess import Preprocess
 from models import checkpoint, registry
-from models.artifact import Artifact
+from models.artifact import Artifact, ArtifactError, record_path_for
 from optimize import augment, kd, rekey
 from optimize.kd import LogitCache, TeacherSignal
 
@@ -161,6 +161,41 @@ def test_rekey_refuses_a_file_that_does_not_match_its_record(tmp_path: Path, mon
     res = {Path(r["file"]).name: r for r in rekey.rekey(tmp_path / "c", 4, _recompute(t, x, []))}
     assert res["epoch_0001.safetensors"]["status"] == "refused" and "record" in res["epoch_0001.safetensors"]["why"]
     assert res["epoch_0000.safetensors"]["status"] == "rekeyed"
+
+
+def test_a_rekey_killed_between_the_file_and_its_record_is_finished_by_the_next_run(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    t, x, _, _ = _build(tmp_path, monkeypatch, FOREIGN)
+    files = sorted((tmp_path / "c" / "members").glob("*/epoch_*.safetensors"))
+    old_records = [record_path_for(f).read_bytes() for f in files]
+    real = os.replace
+
+    def killed_at_the_record(src, dst):  # the process dies after the file is in place, before its record is
+        if str(src).endswith(".artifact.json.rekey"):
+            raise KeyboardInterrupt
+        real(src, dst)
+
+    with monkeypatch.context() as mp:
+        mp.setattr(rekey.os, "replace", killed_at_the_record)
+        with pytest.raises(KeyboardInterrupt):
+            rekey.rekey(tmp_path / "c", 4, _recompute(t, x, []))
+    assert record_path_for(files[0]).read_bytes() == old_records[0]  # the old record, now stale ...
+    with pytest.raises(ArtifactError, match="sha256"):
+        Artifact.load(files[0])
+    assert len(list((tmp_path / "c" / "members").glob("*/epoch_0000.safetensors.artifact.json.rekey"))) == 1  # pending
+    dry = rekey.rekey(tmp_path / "c", 4, _recompute(t, x, []), dry_run=True)
+    assert [r["status"] for r in dry] == ["would-finish", "would-rekey"]
+    assert record_path_for(files[0]).read_bytes() == old_records[0]  # a dry run changes nothing
+    res = rekey.rekey(tmp_path / "c", 4, _recompute(t, x, []))
+    assert [r["status"] for r in res] == ["finished", "rekeyed"]
+    for f in files:
+        assert Artifact.load(f).metrics["rekey"]["ulps"] == 4  # each file and its record agree again
+        assert not list(f.parent.glob("*.rekey"))  # nothing staged is left behind
+    assert [r["status"] for r in rekey.rekey(tmp_path / "c", 4)] == ["current"] * 2
+    # a stale record with nothing pending (e.g. copied over by hand) is refused, not taken as current
+    record_path_for(files[1]).write_bytes(old_records[1])
+    r = rekey.rekey(tmp_path / "c", 4)[1]
+    assert r["status"] == "refused" and "under the new rows but" in r["why"]
 
 
 def test_committed_cache_meta_describes_the_rows_it_was_rekeyed_to() -> None:
