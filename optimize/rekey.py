@@ -35,6 +35,7 @@ record are replaced together: a rekey killed between the two is finished by the 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -83,6 +84,14 @@ class EpochRows:
     host_ulps: int  # how far this host's MKL box sides lie from the reproducible ones
     _unstable: dict[tuple[int, int], torch.Tensor] = dataclasses.field(default_factory=dict)
 
+    @functools.cached_property
+    def new_hash(self) -> str:  # each epoch's hashes once, not once per member file
+        return kd._rows_hash(self.new)
+
+    @functools.cached_property
+    def host_hash(self) -> str:
+        return kd._rows_hash(self.host)
+
     def unstable(self, h: int, w: int) -> torch.Tensor:
         """Which faces (at a member's h x w, where its rows are applied) may erase other pixels when the box's sides
         lie anywhere in the window. Each span is a pair of thresholds on pixel centres, ``c >= start`` and
@@ -124,7 +133,7 @@ def rekey_file(f: Path, rows: EpochRows, ulps: int, recompute: Recompute | None 
     with safe_open(str(f), framework="pt") as fh:
         meta = fh.metadata() or {}
         logits = fh.get_tensor("logits")
-    stored, new_hash, host_hash = meta.get("params_sha256"), kd._rows_hash(rows.new), kd._rows_hash(rows.host)
+    stored, new_hash, host_hash = meta.get("params_sha256"), rows.new_hash, rows.host_hash
     if stored == new_hash:
         if meta.get("sha256") != kd._content_hash(rows.new, logits):
             return out | {"status": "refused", "why": "content hash does not match"}

@@ -198,6 +198,15 @@ def test_a_rekey_killed_between_the_file_and_its_record_is_finished_by_the_next_
     assert r["status"] == "refused" and "under the new rows but" in r["why"]
 
 
+def test_an_epochs_rows_are_hashed_once_for_all_its_member_files(monkeypatch: pytest.MonkeyPatch) -> None:
+    rows = rekey.epoch_rows(32, AUG, 0, 0, 4)
+    calls: list = []
+    real = kd._rows_hash
+    monkeypatch.setattr(kd, "_rows_hash", lambda t: calls.append(1) or real(t))
+    assert [rows.new_hash, rows.host_hash] * 3 == [real(rows.new), real(rows.host)] * 3
+    assert len(calls) == 2  # one each (the comparison calls the unpatched function)
+
+
 def test_committed_cache_meta_describes_the_rows_it_was_rekeyed_to() -> None:
     """The committed release-chain cache is carried over: each file's record names the old rows and the check."""
     files = sorted((REPO / "models/reference/logits/members").glob("*/epoch_*.safetensors"))
