@@ -6,6 +6,7 @@ installed. Ground floor: imports nothing of ours.
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 from pathlib import Path
@@ -18,7 +19,14 @@ ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx
 
 
 def cpu_model_and_flags() -> tuple[str, list[str]]:
-    """("model name" of the first CPU, its flags); ("unknown", []) where /proc/cpuinfo is missing."""
+    """("model name" of the first CPU, its flags); ("unknown", []) where /proc/cpuinfo is missing. Read once per
+    process (a CPU does not change under a running process); each call returns its own list."""
+    model, flags = _cpuinfo()
+    return model, list(flags)
+
+
+@functools.lru_cache(maxsize=1)
+def _cpuinfo() -> tuple[str, tuple[str, ...]]:
     model, flags = "unknown", []
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -28,7 +36,7 @@ def cpu_model_and_flags() -> tuple[str, list[str]]:
                 flags = line.split(":", 1)[1].split()
     except OSError:
         pass
-    return model, flags
+    return model, tuple(flags)
 
 
 def isa(flags: Iterable[str] | None = None) -> list[str]:

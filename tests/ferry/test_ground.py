@@ -201,6 +201,20 @@ def test_hardware_record():
     json.dumps(hw)
 
 
+def test_cpuinfo_is_read_once_and_each_caller_gets_its_own_list(monkeypatch) -> None:
+    reads = []
+    real = Path.read_text
+    monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: reads.append(str(self)) or real(self, *a, **k))
+    hostinfo._cpuinfo.cache_clear()
+    try:
+        first = hostinfo.cpu_model_and_flags()
+        first[1].append("not-a-flag")  # a caller's list is its own
+        assert hostinfo.cpu_model_and_flags()[1] == first[1][:-1] and "not-a-flag" not in hostinfo.isa()
+        assert reads.count("/proc/cpuinfo") == (1 if Path("/proc/cpuinfo").exists() else 0)
+    finally:
+        hostinfo._cpuinfo.cache_clear()
+
+
 # ------------------------------------------------------------------------ ort
 def test_session_options_are_the_robots():
     import onnxruntime as ort
