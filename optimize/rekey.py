@@ -216,6 +216,8 @@ def _record_current(f: Path, new_hash: str, dry_run: bool) -> dict[str, Any]:
                     and done["metrics"]["rows_sha256"] == new_hash)
     except (OSError, ValueError, KeyError, TypeError):
         finishes = False
+    if not finishes and not record_path_for(f).exists():  # a cache from before records: the cache adds one
+        return {"status": "current", "why": "no lineage record (the cache writes one when it opens the file)"}
     if not finishes:
         return {"status": "refused", "why": f"the file is under the new rows but {why}"}
     if not dry_run:

@@ -196,6 +196,8 @@ def test_a_rekey_killed_between_the_file_and_its_record_is_finished_by_the_next_
     record_path_for(files[1]).write_bytes(old_records[1])
     r = rekey.rekey(tmp_path / "c", 4)[1]
     assert r["status"] == "refused" and "under the new rows but" in r["why"]
+    record_path_for(files[1]).unlink()  # no record at all (a cache from before records): current, the cache adds one
+    assert rekey.rekey(tmp_path / "c", 4)[1]["status"] == "current"
 
 
 def test_an_epochs_rows_are_hashed_once_for_all_its_member_files(monkeypatch: pytest.MonkeyPatch) -> None:
