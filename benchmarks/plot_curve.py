@@ -118,11 +118,24 @@ def summarise(hist: list[dict[str, Any]], total_epochs: int | None = None, windo
     return out
 
 
+def _window_means(hist: list[dict[str, Any]], last: int, span: float) -> dict[str, Any]:
+    """Mean validation and train accuracy over the epochs in (last - span, last]: at least the epoch ``last``."""
+    rows = [h for h in hist if last - max(span, 1.0) < int(h["epoch"]) <= last]
+    train = [float(h["train_acc"]) for h in rows if "train_acc" in h]
+    return {"from": int(rows[0]["epoch"]) if rows else None, "to": int(rows[-1]["epoch"]) if rows else None,
+            "val": statistics.fmean(float(h["val_acc"]) for h in rows) if rows else None,
+            "train": statistics.fmean(train) if train else None}
+
+
 def compare(hist: list[dict[str, Any]], ref: list[dict[str, Any]], total_epochs: int | None = None,
-            ref_total: int | None = None) -> dict[str, Any]:
+            ref_total: int | None = None, window_fraction: float = 0.1) -> dict[str, Any]:
     """A reference run against this one: its validation at this run's last epoch (when it got that far), its best
     up to that epoch, and its best and length overall; given this run's schedule length, also its best up to the
-    same fraction of its own schedule (``ref_total`` epochs, default the epochs it ran)."""
+    same fraction of its own schedule (``ref_total`` epochs, default the epochs it ran), and both runs' mean
+    validation (and train) accuracy over the last ``window_fraction`` of their schedules before that point.
+
+    The best-so-far is a maximum, and a maximum over 85 noisy epochs sits higher than one over 23 of the same
+    accuracy; the window means carry no such bias, so they are the fairer of the two when the lengths differ."""
     done = int(hist[-1]["epoch"])
     upto = [float(h["val_acc"]) for h in ref if int(h["epoch"]) <= done]
     at = [float(h["val_acc"]) for h in ref if int(h["epoch"]) == done]
@@ -139,6 +152,8 @@ def compare(hist: list[dict[str, Any]], ref: list[dict[str, Any]], total_epochs:
         upto_k = [float(h["val_acc"]) for h in ref if int(h["epoch"]) <= k]
         out.update(same_point_epoch=k, ref_total=ref_total, best_upto_same_point=max(upto_k) if upto_k else None,
                    lr_at_same_point=next((float(h["lr"]) for h in ref if int(h["epoch"]) == k and "lr" in h), None))
+        out.update(window_fraction=window_fraction, ref_window=_window_means(ref, k, window_fraction * ref_total),
+                   this_window=_window_means(hist, done, window_fraction * total_epochs))
     return out
 
 
@@ -228,13 +243,24 @@ def report(hist: list[dict[str, Any]], s: dict[str, Any], source: str, what: str
                   "schedule scaled to its length (cosine) sets the learning rate by the fraction done, so this is "
                   "where a shorter run stood at the same learning rate:", "",
               "| run | its epoch at the same point | its lr there | its best up to then | "
-              "this run's best so far minus it |", "|---|---|---|---|---|"]
+              "this run's best so far minus it | its mean val over the last "
+              f"{same[0][1]['window_fraction']:.0%} of its schedule before it | this run's mean over its own last "
+              f"{same[0][1]['window_fraction']:.0%} minus it | train acc in those windows: its / this run's |",
+              "|---|---|---|---|---|---|---|---|"]
+
+        def pt(x: float) -> str:
+            return f"{round(x * 100, 2) + 0.0:+.2f} pt"  # + 0.0: no "-0.00"
+
         for label, c in same:
-            b = c["best_upto_same_point"]
+            b, rw, tw = c["best_upto_same_point"], c["ref_window"], c["this_window"]
             lr_k = f"{c['lr_at_same_point']:.2e}" if c["lr_at_same_point"] is not None else "—"
-            diff = f"{round((s['best_val'] - b) * 100, 2) + 0.0:+.2f} pt" if b is not None else "—"
+            diff = pt(s["best_val"] - b) if b is not None else "—"
+            mean = f"{rw['val']:.4f} (epochs {rw['from']}–{rw['to']})" if rw["val"] is not None else "—"
+            mdiff = (f"{tw['val']:.4f} (epochs {tw['from']}–{tw['to']}): {pt(tw['val'] - rw['val'])}"
+                     if rw["val"] is not None and tw["val"] is not None else "—")
+            train = " / ".join(f"{w['train']:.3f}" if w["train"] is not None else "—" for w in (rw, tw))
             L.append(f"| {label} | {c['same_point_epoch']} of {c['ref_total']} | {lr_k} | "
-                     f"{f'{b:.4f}' if b is not None else '—'} | {diff} |")
+                     f"{f'{b:.4f}' if b is not None else '—'} | {diff} | {mean} | {mdiff} | {train} |")
     L += ["", "| epoch | val acc | train acc | train loss | lr | s | img/s |", "|---|---|---|---|---|---|---|"]
 
     def f(h: dict, k: str, fmt: str) -> str:

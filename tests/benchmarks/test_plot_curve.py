@@ -88,7 +88,11 @@ def test_with_the_schedules_length_other_runs_are_set_beside_it_at_the_same_poin
     md = (tmp_path / "c.md").read_text()
     assert "(14 of 40 epochs = 35% done, lr 1.00e-03)" in md
     rows = [r for r in md.splitlines() if r.startswith("| short | 7")]
-    assert rows == ["| short | 7 of 20 | 7.00e-04 | 0.4200 | +14.00 pt |"]
+    # the window means over the last 10 % of each schedule: its epochs 6-7 (val .40 .42, train .35 .36) and this
+    # run's epochs 11-14 (val .50 .55 .54 .56, train .40-.43)
+    assert rows == ["| short | 7 of 20 | 7.00e-04 | 0.4200 | +14.00 pt | 0.4100 (epochs 6–7) | "
+                    "0.5375 (epochs 11–14): +12.75 pt | 0.355 / 0.415 |"]
+    assert "its mean val over the last 10% of its schedule before it" in md
     # a record that names no schedule: the epochs it ran are its schedule (20 here, the same point again epoch 7)
     (tmp_path / "short.safetensors.artifact.json").write_text(json.dumps({"metrics": {"history": ref}}))
     assert pc.compare(_history(14), ref, 40)["same_point_epoch"] == 7
