@@ -11,6 +11,9 @@ The two training stages run in the order ``stages`` lists them, export and quant
   record heads the student's lineage (teacher-or-init → pruned → student → onnx → int8). Issue 19 measured this
   route against the other at an equal graph: 68.77 % against 68.24 % PublicTest at 2.7× less CPU (BENCHMARKS.md,
   "Prune the KD student").
+- ``prune_from = "<checkpoint>"`` with ``["prune", …]`` (or ``["prune", "distill", …]``): prune a net that exists
+  already, a committed student say, so a chain can continue from it without retraining the stages that made it.
+  ``[distill]`` still says what prune inherits (data, aug, seed, the teacher's TTA and cached epochs).
 
 The data is read and split once (``ferry.splits.prepare_source``) and handed to every stage: the teacher (when its
 ``[data]`` is distill's), distill, prune, and the faces of export's parity check and of quantize's calibration and
@@ -71,6 +74,9 @@ class Recipe:
     teacher_checkpoint: str = ""  # an existing teacher artifact or ensemble card; "" = train [teacher]
     train_teacher_if_missing: bool = False  # a teacher_checkpoint that does not exist: train [teacher] (else error)
     stages: tuple[str, ...] = ("distill", "prune", "export", "quantize")
+    # the net the prune stage starts from: a checkpoint with its record (a committed student, say); "" = the stage
+    # before it (distill's student), or [distill] init_checkpoint when prune runs first, else the teacher
+    prune_from: str = ""
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     prune: PruneConfig = field(default_factory=PruneConfig)
@@ -89,6 +95,16 @@ class Recipe:
         if order != sorted(order):
             raise ValueError(f"Recipe: stages {list(self.stages)} are out of order: the training stages (distill, "
                              "prune, in either order) come first, then export, then quantize")
+        if self.prune_from:
+            if "prune" not in self.stages:
+                raise ValueError(f"Recipe: prune_from = {self.prune_from!r} names the net to prune, but stages "
+                                 f"{list(self.stages)} has no prune; add it, or drop prune_from")
+            if "distill" in self.stages and not self.prune_first:
+                raise ValueError(f"Recipe: prune_from = {self.prune_from!r} and the distill stage before prune both "
+                                 "name the net to prune (distill's student); drop prune_from, or distill")
+            if self.prune_first and self.distill.init_checkpoint:
+                raise ValueError(f"Recipe: prune_from = {self.prune_from!r} and [distill] init_checkpoint = "
+                                 f"{self.distill.init_checkpoint!r} both name the net to prune first; keep one")
 
     @property
     def prune_first(self) -> bool:
@@ -222,7 +238,10 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
             last = arts["distill"] = distill(last, recipe.distill, out / "student", prepared=prepared())
         else:
             src = last
-            if recipe.prune_first and recipe.distill.init_checkpoint:  # the net distill would have started from
+            if recipe.prune_from:  # a committed net: no stage before prune has to run (or be retrained) for it
+                src = Artifact.load(recipe.prune_from)
+                log.info("pipeline: pruning %s (prune_from = %s)", src.name, recipe.prune_from)
+            elif recipe.prune_first and recipe.distill.init_checkpoint:  # the net distill would have started from
                 src = Artifact.load(recipe.distill.init_checkpoint)
                 log.info("pipeline: pruning %s (%s) first, then distilling into it", src.name,
                          recipe.distill.init_checkpoint)
@@ -275,7 +294,9 @@ def main(argv: list[str] | None = None) -> int:
         elif tck is not None and not recipe.train_teacher_if_missing:
             raise TeacherError(f"teacher_checkpoint {tck} does not exist; fix the path, or set "
                                "train_teacher_if_missing = true in the recipe to train [teacher] into it")
-        if recipe.prune_first and recipe.distill.init_checkpoint:
+        if recipe.prune_from:
+            Artifact.load(recipe.prune_from)  # the net to prune: a missing file or bad record is said now
+        elif recipe.prune_first and recipe.distill.init_checkpoint:
             Artifact.load(recipe.distill.init_checkpoint)  # the net to prune first: a bad record is said now
         if args.resume_from and not Path(args.resume_from).is_dir():
             raise cfgio.ConfigError(f"--resume-from {args.resume_from}: no such folder; give the folder "

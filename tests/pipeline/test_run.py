@@ -128,7 +128,8 @@ def test_the_training_stages_run_in_the_order_listed() -> None:
     assert not cfgio.from_dict(Recipe, {"stages": ["prune", "export"]}).prune_first  # prune alone: the teacher
 
 
-def _wired_run(tmp_path: Path, monkeypatch, stages: list[str], init: str = "") -> tuple[dict, list]:
+def _wired_run(tmp_path: Path, monkeypatch, stages: list[str], init: str = "",
+               prune_from: str = "") -> tuple[dict, list]:
     """``run`` with distill and prune replaced by recorders (no training): what each stage got as input."""
     from dataclasses import replace
 
@@ -136,11 +137,10 @@ def _wired_run(tmp_path: Path, monkeypatch, stages: list[str], init: str = "") -
     teacher = Artifact.create(name="t", stage="teacher", path=_file(tmp_path / "t.safetensors"), config={},
                               preprocessing={})
     teacher.save()
-    init_art = None
-    if init:
-        init_art = Artifact.create(name="init", stage="teacher", path=_file(tmp_path / init), config={},
-                                   preprocessing={})
-        init_art.save()
+    for name, path in (("init", init), ("committed", prune_from)):
+        if path:
+            Artifact.create(name=name, stage="student", path=_file(tmp_path / path), config={},
+                            preprocessing={}).save()
     calls = []
 
     def fake_distill(src, cfg, out_dir, prepared=None):
@@ -164,6 +164,8 @@ def _wired_run(tmp_path: Path, monkeypatch, stages: list[str], init: str = "") -
                           "stages": stages, "distill": {"data": {"source": str(root)}}})
     if init:
         r = replace(r, distill=replace(r.distill, init_checkpoint=init))
+    if prune_from:
+        r = replace(r, prune_from=prune_from)
     return run(r), calls
 
 
@@ -193,6 +195,31 @@ def test_distill_then_prune_prunes_the_student(tmp_path: Path, monkeypatch) -> N
     arts, calls = _wired_run(tmp_path, monkeypatch, ["distill", "prune"], init="init.safetensors")
     assert calls == [("distill", "t", "init.safetensors", ""), ("prune", "s", "t")]
     assert list(arts) == ["teacher", "distill", "prune"]
+
+
+def test_prune_from_prunes_a_committed_net_with_no_stage_before_it(tmp_path: Path, monkeypatch) -> None:
+    arts, calls = _wired_run(tmp_path, monkeypatch, ["prune"], prune_from="committed.safetensors")
+    assert calls == [("prune", "committed", "t")]  # the recipe's teacher still teaches the recovery
+    assert list(arts) == ["teacher", "prune"]
+    assert [e["name"] for e in arts["prune"].lineage] == ["committed"]  # the pruned net descends from it
+
+
+def test_prune_from_then_distill_distils_into_the_pruned_committed_net(tmp_path: Path, monkeypatch) -> None:
+    arts, calls = _wired_run(tmp_path, monkeypatch, ["prune", "distill"], prune_from="committed.safetensors")
+    assert calls == [("prune", "committed", "t"),
+                     ("distill", "committed.p", "run/pruned/p.safetensors", "t.safetensors")]
+    assert [e["name"] for e in arts["distill"].lineage] == ["committed", "committed.p"]
+
+
+@pytest.mark.parametrize("d, fragment", [
+    ({"stages": ["distill", "export"], "prune_from": "x.safetensors"}, "has no prune"),
+    ({"stages": ["distill", "prune"], "prune_from": "x.safetensors"}, "both name the net to prune"),
+    ({"stages": ["prune", "distill"], "prune_from": "x.safetensors",
+      "distill": {"init_checkpoint": "y.safetensors"}}, "keep one"),
+])
+def test_prune_from_that_another_key_contradicts_is_refused(d, fragment) -> None:
+    with pytest.raises(cfgio.ConfigError, match=fragment):
+        recipe_from_dict(d)
 
 
 def test_later_stages_inherit_the_recipes_data_and_cache_epochs() -> None:
@@ -258,6 +285,11 @@ def _bad_recipe_cases():
         ("prune first, broken init record",
          'stages = ["prune", "distill"]\n[distill]\ninit_checkpoint = "{tmp}/t.safetensors"\n', [],
          "no artifact record"),
+        ("prune_from, broken record", 'stages = ["prune"]\nprune_from = "{tmp}/t.safetensors"\n', [],
+         "no artifact record"),
+        ("prune_from after distill", 'prune_from = "{tmp}/t.safetensors"\n', [], "both name the net to prune"),
+        ("prune_from without prune", 'stages = ["distill"]\nprune_from = "{tmp}/t.safetensors"\n', [],
+         "has no prune"),
         ("override without =", "", ["--set", "distill.loop"], "must look like key=value"),
         ("override typo", "", ["--set", "prune.ratoi=0.3"], "unknown key(s) ['ratoi']"),
         ("missing --data", "", ["--data", "{tmp}/no-such-fer2013"], "does not exist"),
