@@ -112,6 +112,12 @@ class Recipe:
         return ("prune" in self.stages and "distill" in self.stages
                 and self.stages.index("prune") < self.stages.index("distill"))
 
+    @property
+    def prune_source(self) -> str:
+        """The checkpoint the prune stage starts from when it is not the stage before it: ``prune_from``, else
+        ``[distill] init_checkpoint`` in a prune-first recipe (the net distill would have started from); ""."""
+        return self.prune_from or (self.distill.init_checkpoint if self.prune_first else "")
+
     def with_data(self, source: str) -> "Recipe":
         return replace(self, teacher=replace(self.teacher, data=replace(self.teacher.data, source=source)),
                        distill=replace(self.distill, data=replace(self.distill.data, source=source)))
@@ -238,13 +244,10 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
             last = arts["distill"] = distill(last, recipe.distill, out / "student", prepared=prepared())
         else:
             src = last
-            if recipe.prune_from:  # a committed net: no stage before prune has to run (or be retrained) for it
-                src = Artifact.load(recipe.prune_from)
-                log.info("pipeline: pruning %s (prune_from = %s)", src.name, recipe.prune_from)
-            elif recipe.prune_first and recipe.distill.init_checkpoint:  # the net distill would have started from
-                src = Artifact.load(recipe.distill.init_checkpoint)
-                log.info("pipeline: pruning %s (%s) first, then distilling into it", src.name,
-                         recipe.distill.init_checkpoint)
+            if recipe.prune_source:  # a net that exists: no stage before prune has to run (or be retrained)
+                src = Artifact.load(recipe.prune_source)
+                log.info("pipeline: pruning %s (%s)%s", src.name, recipe.prune_source,
+                         ", then distilling into it" if recipe.prune_first else "")
             same = prune_cfg.data == recipe.distill.data
             last = arts["prune"] = prune(src, prune_cfg, out / "pruned", teacher=teacher or arts["teacher"],
                                          prepared=prepared() if same else None)
@@ -294,10 +297,8 @@ def main(argv: list[str] | None = None) -> int:
         elif tck is not None and not recipe.train_teacher_if_missing:
             raise TeacherError(f"teacher_checkpoint {tck} does not exist; fix the path, or set "
                                "train_teacher_if_missing = true in the recipe to train [teacher] into it")
-        if recipe.prune_from:
-            Artifact.load(recipe.prune_from)  # the net to prune: a missing file or bad record is said now
-        elif recipe.prune_first and recipe.distill.init_checkpoint:
-            Artifact.load(recipe.distill.init_checkpoint)  # the net to prune first: a bad record is said now
+        if recipe.prune_source:
+            Artifact.load(recipe.prune_source)  # the net to prune: a missing file or bad record is said now
         if args.resume_from and not Path(args.resume_from).is_dir():
             raise cfgio.ConfigError(f"--resume-from {args.resume_from}: no such folder; give the folder "
                                     f"`python -m optimize.state keep` wrote (e.g. {state.STATE_ROOT}/<run>)")
