@@ -64,18 +64,12 @@ def ratio_to(rounds: list[dict[str, dict[str, float]]], cell: str, base: str, st
 
 
 def artifact_of(path: Path):
-    """The artifact record of an ONNX file (its ``.artifact.json``) or of a release bundle folder (its manifest:
-    name, stage, labels, preprocessing and counts of the source artifact; the file is the bundle's model)."""
+    """The artifact record of an ONNX file (its ``.artifact.json``) or of a release bundle folder
+    (``Artifact.from_bundle``: the source artifact's record; the file is the bundle's model)."""
     from models.artifact import Artifact
 
     if path.is_dir():
-        from ferry_robot.bundle import load_bundle
-
-        b = load_bundle(str(path))
-        src, m = b.manifest["source_artifact"], b.manifest["metrics"]
-        return Artifact.create(name=src["name"], stage=src["stage"], path=b.model_path, config={},
-                               preprocessing=b.preprocess.to_dict(), labels=list(b.labels),
-                               metrics={k: m[k] for k in ("params", "macs") if k in m})
+        return Artifact.from_bundle(path)
     if path.suffix != ".onnx":
         raise ValueError(f"{path}: not an ONNX model or a release bundle folder (the session options are ONNX "
                          f"Runtime's)")

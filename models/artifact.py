@@ -90,6 +90,31 @@ class Artifact:
         art._check()
         return art
 
+    @classmethod
+    def from_bundle(cls, folder: str | Path) -> "Artifact":
+        """The record of a release bundle's model, rebuilt from its manifest after ``ferry_robot.bundle`` verified
+        the bundle (files, sha256, self-test): the source artifact's name, stage, labels, preprocessing, counts and
+        lineage; ``path`` is the bundle's model file. The manifest's lineage ends with the source itself, which the
+        record's lineage (parents only) leaves out when the bundle holds the source byte for byte. ArtifactError
+        names the folder when it is no bundle or does not verify."""
+        from ferry_robot.bundle import BundleError, load_bundle
+
+        try:
+            b = load_bundle(str(folder))
+        except BundleError as e:
+            raise ArtifactError(f"{folder}: not a release bundle that verifies ({e})") from e
+        src, metrics = b.manifest["source_artifact"], b.manifest["metrics"]
+        sha = sha256_file(b.model_path)
+        chain = [{k: e[k] for k in ("name", "stage", "sha256")} for e in b.manifest["lineage"]]
+        if chain and chain[-1]["sha256"] == sha:
+            chain = chain[:-1]
+        art = cls(name=src["name"], stage=src["stage"], path=Path(b.model_path).resolve(), sha256=sha,
+                  parent_sha256=chain[-1]["sha256"] if chain else None, config={"bundle": b.name},
+                  preprocessing=b.preprocess.to_dict(), lineage=chain, labels=list(b.labels),
+                  metrics={k: metrics[k] for k in ("params", "macs") if k in metrics})
+        art._check(Path(folder))
+        return art
+
     # ------------------------------------------------------------------ IO
     @property
     def record_path(self) -> Path:

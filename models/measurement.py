@@ -209,7 +209,8 @@ class WholeFrame(_Record):
 @dataclass(frozen=True)
 class Latency(_Record):
     """The latency worker's figures: batch 1 (``face``), batch N (``frame``), the session call alone, the whole
-    frame (ONNX only), load time and RSS; raw timings are in the ``timings`` .npz."""
+    frame (ONNX only), load time and RSS; raw timings are in the ``timings`` .npz. Timed in interleaved rounds
+    (``profiles.measure.measure_interleaved``), the series are the rounds' pooled samples."""
     load_s: float
     runtime: dict[str, Any]
     rss_baseline_mb: float
@@ -222,6 +223,10 @@ class Latency(_Record):
     frame: FrameTiming
     face_model_only: Timing | None
     timings: str
+    rounds: int | None = None  # timed in this many interleaved rounds (``profiles.run --rounds``); None: one series
+    round_face_median_ms: list[float] | None = None  # each round's face median: the host's drift over the run
+
+    OMIT_NONE = ("rounds", "round_face_median_ms")
 
 
 @dataclass(frozen=True)

@@ -437,10 +437,79 @@ def measure_latency(art, profile, data_dir: str | Path | None, work_dir: str | P
     ``profiles.run`` times every artifact before it scores any, so no timing follows minutes of full-load scoring
     (a torch teacher's) in the same run. Competing load during a timing is measured, not inferred: the worker
     records the pinned cores' busy time spent by other processes (``latency.host.other_cpus``)."""
+    (out,) = measure_interleaved([(art, tta)], profile, data_dir, work_dir, 1, threads=threads, spin=spin)
+    if isinstance(out, MeasureError):
+        raise out
+    return out
+
+
+def measure_interleaved(jobs: list[tuple[Any, str]], profile, data_dir: str | Path | None, work_dir: str | Path,
+                        rounds: int, *, threads: int | None = None, spin: str | None = None,
+                        progress: bool = False) -> list[Measurement | MeasureError]:
+    """:func:`measure_latency` of every (artifact, TTA mode) in ``jobs``, timed in ``rounds`` interleaved rounds:
+    each round runs every job once in turn, in a fresh pinned worker, with 1/``rounds`` of the profile's runs,
+    frames and seconds, and each job's samples are pooled over the rounds. Host drift (a neighbour's load, clock
+    changes) then falls on every job alike instead of on whichever ran in the bad minute, so the artifacts' figures
+    can be compared with each other; each record keeps its per-round face medians (``latency.round_face_median_ms``)
+    so the drift itself is visible. One result per job, in order: its Measurement, or the MeasureError of the first
+    round that failed (a failed job is not timed again)."""
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds}")
     work_dir = Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    prepared: list[dict[str, Any] | MeasureError] = []
+    for art, tta in jobs:
+        try:
+            prepared.append(_prepare_latency(art, profile, data_dir, tta, threads, spin, rounds))
+        except MeasureError as e:
+            prepared.append(e)
+    raws: list[list[dict[str, Any]]] = [[] for _ in jobs]
+    t0 = time.perf_counter()
+    order = [(i, j) for i in range(rounds) for j in range(len(jobs))]
+    if progress:
+        from tqdm import tqdm
+
+        order = tqdm(order, desc=f"profile: latency ({rounds} rounds)" if rounds > 1 else "profile: latency",
+                     unit="run", file=sys.stderr)
+    walls = [0.0] * len(jobs)
+    for i, j in order:
+        job = prepared[j]
+        if isinstance(job, MeasureError):
+            continue
+        t = time.perf_counter()
+        try:
+            raws[j].append(_run_worker("latency", job["spec"], work_dir,
+                                       job["tag"] + ("" if rounds == 1 else f".r{i}"), _timeout(profile)))
+        except MeasureError as e:
+            prepared[j] = e
+        walls[j] += time.perf_counter() - t
+    out: list[Measurement | MeasureError] = []
+    for j, (art, tta) in enumerate(jobs):
+        job = prepared[j]
+        if isinstance(job, MeasureError):
+            out.append(job)
+            continue
+        raw = _pool_rounds(raws[j]) if rounds > 1 else raws[j][0]
+        try:
+            lat = _summarise_latency(raw, work_dir / f"{job['tag']}.timings.npz", f"{art.path}: latency worker")
+        except MeasureError as e:
+            out.append(e)
+            continue
+        out.append(Measurement(name=art.name, stage=art.stage, kind=job["kind"], path=str(art.path), tta=tta,
+                               sha256=art.sha256, parent_sha256=art.parent_sha256, lineage=art.lineage,
+                               preprocessing=art.preprocessing, size=job["size"], io=job["io"],
+                               params=job["counts"].get("params"), macs=job["counts"].get("macs"),
+                               counts_source=job["source"] if job["counts"] else None, labels=job["labels"],
+                               latency=lat, rss_peak_mb=lat.rss_peak_mb, measure_wall_s=walls[j]))
+    log.debug("measure: %d latency job(s) x %d round(s) in %.0f s", len(jobs), rounds, time.perf_counter() - t0)
+    return out
+
+
+def _prepare_latency(art, profile, data_dir, tta: str, threads: int | None, spin: str | None,
+                     rounds: int) -> dict[str, Any]:
+    """One job's static figures (size, counts, I/O) and its worker spec, with 1/``rounds`` of the timed work."""
     path = Path(art.path)
     kind = kind_of(path)
-    tag = _tag(art, tta)
     counts = {k: int(art.metrics[k]) for k in ("params", "macs") if isinstance(art.metrics.get(k), (int, float))}
     source = "record"
     io = None
@@ -453,27 +522,45 @@ def measure_latency(art, profile, data_dir: str | Path | None, work_dir: str | P
                 source = "onnx graph" if not counts.keys() & art.metrics.keys() else "record + onnx graph"
     except Exception as e:  # protobuf/onnx raise their own types for a corrupt file
         raise MeasureError(f"{path}: cannot read the model ({type(e).__name__}: {e})") from e
-    m = profile.measure
-    base = {"path": str(path), "kind": kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing,
-            "tta": tta, **({} if threads is None else {"threads": int(threads)}),
-            **({} if spin is None else {"spin": spin})}
-    labels = list(art.labels)
-    output_kind = io.output_kind if io is not None else "logits"
-    t0 = time.perf_counter()
-    fs = profile.frame
+    m, fs = profile.measure, profile.frame
+
+    def share(n: int) -> int:  # this round's part of a count (the pooled series keeps at least the whole)
+        return -(-n // rounds)
+
     frame_spec = {"rate_hz": fs.rate_hz, "faces": fs.faces, "detector": fs.detector, "detect_width": fs.detect_width,
-                  "size": list(fs.size), "frames": fs.frames} if fs.rate_hz else None
-    raw = _run_worker("latency", {**base, "crop_size": m.crop_size, "measure": {
-        "warmup": m.warmup, "runs": m.runs, "runs_frame": m.runs_frame, "max_seconds": m.max_seconds,
-        "min_runs": m.min_runs}, "faces_per_frame": profile.latency.faces_per_frame, "labels": labels,
-        "output_kind": output_kind, "frame": frame_spec, "data": None if data_dir is None else str(data_dir)},
-        work_dir, tag, _timeout(profile))
-    lat = _summarise_latency(raw, work_dir / f"{tag}.timings.npz", f"{path}: latency worker")
-    return Measurement(name=art.name, stage=art.stage, kind=kind, path=str(path), tta=tta, sha256=art.sha256,
-                       parent_sha256=art.parent_sha256, lineage=art.lineage, preprocessing=art.preprocessing,
-                       size=size, io=io, params=counts.get("params"), macs=counts.get("macs"),
-                       counts_source=source if counts else None, labels=labels, latency=lat,
-                       rss_peak_mb=lat.rss_peak_mb, measure_wall_s=time.perf_counter() - t0)
+                  "size": list(fs.size), "frames": share(fs.frames)} if fs.rate_hz else None
+    spec = {"path": str(path), "kind": kind, "cores": profile.cpu.cores, "preprocessing": art.preprocessing,
+            "tta": tta, **({} if threads is None else {"threads": int(threads)}),
+            **({} if spin is None else {"spin": spin}),
+            "crop_size": m.crop_size,
+            "measure": {"warmup": m.warmup, "runs": share(m.runs), "runs_frame": share(m.runs_frame),
+                        "max_seconds": m.max_seconds / rounds, "min_runs": share(m.min_runs)},
+            "faces_per_frame": profile.latency.faces_per_frame, "labels": list(art.labels),
+            "output_kind": io.output_kind if io is not None else "logits", "frame": frame_spec,
+            "data": None if data_dir is None else str(data_dir)}
+    return {"spec": spec, "tag": _tag(art, tta), "kind": kind, "size": size, "io": io, "counts": counts,
+            "source": source, "labels": list(art.labels)}
+
+
+def _pool_rounds(raws: list[dict[str, Any]]) -> dict[str, Any]:
+    """One worker output from several rounds' outputs: the timings concatenated, peak memory and competing load
+    the worst round's, load time the median; ``rounds`` and each round's face median say how far the host drifted."""
+    first = raws[0]
+    out = {**first, "samples_face_ms": [x for r in raws for x in r["samples_face_ms"]],
+           "samples_frame_ms": [x for r in raws for x in r["samples_frame_ms"]],
+           "samples_model_only_ms": None if first["samples_model_only_ms"] is None
+           else [x for r in raws for x in r["samples_model_only_ms"]],
+           "load_s": float(np.median([r["load_s"] for r in raws])),
+           **{k: max(r[k] for r in raws) for k in ("rss_baseline_mb", "rss_classifier_mb", "rss_peak_mb")},
+           "rounds": len(raws), "round_face_median_ms": [float(np.median(r["samples_face_ms"])) for r in raws]}
+    worst = max(raws, key=lambda r: (r["host"].get("other_cpus") or 0.0, r["host"]["loadavg_1m"]))
+    out["host"] = {**first["host"], **{k: worst["host"][k] for k in ("other_cpus", "loadavg_1m") if k in worst["host"]}}
+    if first.get("pipeline"):
+        pls = [r["pipeline"] for r in raws]
+        out["pipeline"] = {**pls[0], "samples_ms": {k: [x for p in pls for x in p["samples_ms"][k]]
+                                                    for k in pls[0]["samples_ms"]},
+                           "detected_mean": float(np.mean([p["detected_mean"] for p in pls]))}
+    return out
 
 
 def add_accuracy(rec: Measurement, art, profile, data_dir: str | Path, work_dir: str | Path) -> Measurement:

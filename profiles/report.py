@@ -252,17 +252,27 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
     lines += [f"Release candidate (highest CI lower bound, then smallest, then fastest): "
               f"`{rc.name}` ({rc.sha256[:12]})" + (f", TTA {rc.tta}" if rc.tta and report.several_tta else "")
               if rc else "Release candidate: none — no artifact passes.", ""]
-    lines += ["## Latency detail", "", "| Model | face runs | face p95 95% CI ms | model-only p95 ms | frame runs | "
-              "load s | other processes' CPUs / load avg (1 min) |", "|---|---|---|---|---|---|---|"]
+    rounds = max((r.latency.rounds or 1 for r in report.artifacts if r.latency is not None), default=1)
+    lines += ["## Latency detail", ""]
+    if rounds > 1:
+        lines += [f"Timed in {rounds} interleaved rounds: each round timed every record once in turn, in a fresh "
+                  "process, and a record's figures pool its rounds, so host drift falls on all records alike. "
+                  "\"round medians\" is the range of its per-round face medians: the drift the pooling spread.", ""]
+    lines += ["| Model | face runs | face p95 95% CI ms | model-only p95 ms | frame runs | load s | other processes' "
+              "CPUs / load avg (1 min) |" + (" round medians ms |" if rounds > 1 else ""),
+              "|---|---|---|---|---|---|---|" + ("---|" if rounds > 1 else "")]
     for r in report.artifacts:
         L = r.latency
         if L is None:
-            lines.append(f"| {_shown(report, r)} | not measured: {(r.error or '?').splitlines()[0][:120]} | | | | | |")
+            lines.append(f"| {_shown(report, r)} | not measured: {(r.error or '?').splitlines()[0][:120]} | | | | | |"
+                         + (" |" if rounds > 1 else ""))
             continue
         mo = L.face_model_only
+        rm = L.round_face_median_ms
         lines.append(f"| {_shown(report, r)} | {L.face.runs} | [{L.face.p95_ci95_low_ms:.2f}, {L.face.p95_ci95_high_ms:.2f}] "
                      f"| {_f(mo and mo.p95_ms, '.2f')} | {L.frame.runs} | {L.load_s:.2f} | "
-                     f"{_f(L.host.other_cpus, '.2f')} / {L.host.loadavg_1m} |")
+                     f"{_f(L.host.other_cpus, '.2f')} / {L.host.loadavg_1m} |"
+                     + ((f" {min(rm):.2f}–{max(rm):.2f} ({len(rm)}) |" if rm else " – |") if rounds > 1 else ""))
     fs = p.get("frame") or {}
     if fs.get("rate_hz"):
         w, h = fs["size"]

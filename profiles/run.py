@@ -2,12 +2,14 @@
 
 ``python -m profiles.run [ARTIFACTS...] --profile profiles/tiago_pp.toml --data DIR --out reports/profile``
 
-ARTIFACTS are artifact files or their ``.artifact.json`` records (default: every record under ``artifacts/``).
+ARTIFACTS are artifact files, their ``.artifact.json`` records or release bundle folders (``models/release/current``;
+measured under ``--tta`` like any artifact) (default: every record under ``artifacts/``).
 ``--tta flip,none`` measures each under each mode (one record per artifact and mode), and the gate chooses among
 them: a profile with a tight budget (``profiles/tiago_pp_crowd.toml``: 8 faces at 30 Hz) can take a cheaper mode.
 Teachers and parents named in their lineage are looked up under ``--search`` (default ``artifacts/``) and measured
 too, so each artifact gets its paired comparison. Exits 1 when no artifact passes (the reasons go to stderr), 2 on
-bad input. Writes ``OUT/profile.json`` (every figure), ``OUT/profile.md`` and the plots.
+bad input. ``--rounds K`` times the artifacts in K interleaved rounds, so figures that are compared with each
+other carry the same host drift. Writes ``OUT/profile.json`` (every figure), ``OUT/profile.md`` and the plots.
 """
 
 from __future__ import annotations
@@ -33,13 +35,15 @@ log = logging.getLogger(__name__)
 
 
 def discover(roots: list[Path]) -> list[Artifact]:
-    """Every loadable artifact record under ``roots`` (sha256-verified), sorted by path; broken ones are logged."""
+    """Every loadable artifact under ``roots`` (sha256-verified), sorted by path; broken ones are logged. A root is
+    a record, a folder searched for records, or a release bundle folder (``Artifact.from_bundle``)."""
     out, seen = [], set()
     for root in roots:
-        recs = [root] if root.is_file() else sorted(root.rglob("*" + RECORD_SUFFIX))
+        bundle = root.is_dir() and (root / "manifest.json").is_file()
+        recs = [root] if root.is_file() or bundle else sorted(root.rglob("*" + RECORD_SUFFIX))
         for rec in recs:
             try:
-                art = Artifact.load(rec)
+                art = Artifact.from_bundle(rec) if bundle else Artifact.load(rec)
             except ArtifactError as e:
                 log.warning("profile: skipping %s", e)
                 continue
@@ -82,16 +86,27 @@ def parse_tta(text: str) -> tuple[str, ...]:
     return modes
 
 
+def check_rounds(rounds: int) -> int:
+    """``--rounds``: a whole number >= 1; ValueError names the bad one."""
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+        raise ValueError(f"--rounds {rounds!r}: give a whole number >= 1 (1 = one series per artifact)")
+    return rounds
+
+
 def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Path | None, out_dir: Path,
                       profile_path: Path | None = None, command: str | None = None,
-                      tta: str | tuple[str, ...] = "none", embedded: bool = False) -> ProfileReport:
+                      tta: str | tuple[str, ...] = "none", embedded: bool = False,
+                      rounds: int = 1) -> ProfileReport:
     """Measure, pair and gate every artifact under every TTA mode in ``tta``; returns the report (also written as
     OUT/profile.json).
 
     Each (artifact, mode) is one record: the robot runs a model under one mode, and a slower mode is another
     setting of the same file, so the gate can choose a cheaper mode where a profile's budget excludes the better
     one. Pairs (teacher, parent) are taken under the same mode. Every latency is measured before any accuracy
-    pass, so no timing follows minutes of a torch teacher's full-load evaluation."""
+    pass, so no timing follows minutes of a torch teacher's full-load evaluation. ``rounds`` > 1 times the records
+    in that many interleaved rounds (``profiles.measure.measure_interleaved``), so records that are compared with
+    each other (two graphs near a latency limit) carry the same drift; 1 times each record in one series."""
+    check_rounds(rounds)
     from tqdm import tqdm
 
     modes = parse_tta(tta) if isinstance(tta, str) else tuple(tta)
@@ -99,12 +114,20 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
     arts = sorted(arts, key=lambda a: (len(a.lineage), a.name))  # teachers first, then their descendants
     jobs = [(a, m) for a in arts for m in modes]
     measured: dict[tuple[str, str], Measurement] = {}
-    for art, mode in tqdm(jobs, desc="profile: latency", unit="run", file=sys.stderr):
-        try:
-            measured[art.sha256, mode] = meas.measure_latency(art, profile, data_dir, work, mode)
-        except meas.MeasureError as e:  # one broken artifact must not hide the others' figures
-            log.error("profile: %s (tta %s): %s", art.name, mode, e)
-            measured[art.sha256, mode] = meas.failed_record(art, str(e), mode)
+    if rounds == 1:
+        timed = []
+        for art, mode in tqdm(jobs, desc="profile: latency", unit="run", file=sys.stderr):
+            try:
+                timed.append(meas.measure_latency(art, profile, data_dir, work, mode))
+            except meas.MeasureError as e:
+                timed.append(e)
+    else:  # every artifact once per round, in turn: drift falls on all alike
+        timed = meas.measure_interleaved(jobs, profile, data_dir, work, rounds, progress=True)
+    for (art, mode), r in zip(jobs, timed):
+        if isinstance(r, meas.MeasureError):  # one broken artifact must not hide the others' figures
+            log.error("profile: %s (tta %s): %s", art.name, mode, r)
+            r = meas.failed_record(art, str(r), mode)
+        measured[art.sha256, mode] = r
     if data_dir is not None:
         for art, mode in tqdm(jobs, desc="profile: accuracy", unit="run", file=sys.stderr):
             r = measured[art.sha256, mode]
@@ -158,8 +181,8 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ferry-profile", description=__doc__.splitlines()[0])
-    ap.add_argument("artifacts", nargs="*", help="artifact files or .artifact.json records (default: all under "
-                                                 "--search)")
+    ap.add_argument("artifacts", nargs="*", help="artifact files, .artifact.json records or release bundle folders "
+                                                 "(default: all under --search)")
     ap.add_argument("--profile", default="profiles/tiago_pp.toml", help="robot profile TOML")
     ap.add_argument("--data", help="FER2013 folder with test/<class>/*.jpg (default: $FER2013_DIR)")
     ap.add_argument("--out", default="reports/profile", help="report folder")
@@ -170,11 +193,16 @@ def main(argv: list[str] | None = None) -> int:
                     "test-time augmentation (none, flip, tencrop; accuracy and latency), or under each of a comma "
                     "list (flip,none): every mode is then its own record, and the gate chooses the artifact and "
                     "the mode; the release manifest carries the chosen mode")
+    ap.add_argument("--rounds", type=int, default=1, help="time the artifacts in this many interleaved rounds: "
+                    "each round times every artifact (and mode) once in turn, in a fresh process, with 1/ROUNDS of "
+                    "the profile's runs, and the rounds' samples are pooled, so drift on a shared host falls on all "
+                    "alike (use 3-5 to compare graphs near a latency limit); default 1: one series each")
     ap.add_argument("--peers", metavar="FILE", help="bench_peers.py --json-out file: the peer's rows in the report")
     args = ap.parse_args(argv)
     setup_logging()
     try:
         modes = parse_tta(args.tta)
+        check_rounds(args.rounds)
         profile = load_profile(args.profile)
         data_dir = resolve_data_dir(args.data)
         embedded = data_dir is None
@@ -184,8 +212,8 @@ def main(argv: list[str] | None = None) -> int:
             data_dir = synthetic.ensure_default()
         search = Path(args.search)
         index = discover([search]) if search.exists() else []
-        arts = discover([Path(p) if p.endswith(RECORD_SUFFIX) else Path(p + RECORD_SUFFIX) for p in args.artifacts]) \
-            if args.artifacts else index
+        arts = discover([Path(p) if p.endswith(RECORD_SUFFIX) or Path(p).is_dir() else Path(p + RECORD_SUFFIX)
+                         for p in args.artifacts]) if args.artifacts else index
     except (ConfigError, ArtifactError, ValueError) as e:
         log.error("%s", e)
         return 2
@@ -201,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     import shlex
 
     command = "python -m profiles.run " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
-    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command, modes, embedded)
+    report = profile_artifacts(arts, profile, data_dir, out, Path(args.profile), command, modes, embedded,
+                                args.rounds)
     from profiles.report import write_report
 
     paths = write_report(report, out, args.peers)

@@ -101,3 +101,19 @@ def test_labels_are_part_of_the_record(tmp_path: Path) -> None:
     assert Artifact.load(tmp_path / "child.bin").labels == list(LABELS)
     with pytest.raises(ArtifactError, match="labels must be"):
         Artifact.create(name="bad", stage="teacher", path=f, config={}, preprocessing={}, labels=["a", "a"])
+
+
+def test_a_release_bundle_is_its_source_artifact(tmp_path: Path) -> None:
+    """``Artifact.from_bundle``: the committed release's model as the record it was released from — its name,
+    stage, sha256 and parents from the verified manifest; a folder that is no bundle is an ArtifactError."""
+    root = Path(__file__).parents[2] / "models" / "release" / "current"
+    m = json.loads((root / "manifest.json").read_text())
+    art = Artifact.from_bundle(root)
+    assert (art.name, art.stage, art.sha256) == (m["source_artifact"]["name"], m["source_artifact"]["stage"],
+                                                 m["model"]["sha256"])
+    assert art.path == (root / "model.onnx").resolve() and list(art.labels) == m["labels"]
+    assert art.lineage == [{k: e[k] for k in ("name", "stage", "sha256")} for e in m["lineage"][:-1]]
+    assert art.parent_sha256 == m["lineage"][-2]["sha256"] and art.metrics["macs"] == m["metrics"]["macs"]
+    assert art.preprocessing["size"] == m["input"]["size"]
+    with pytest.raises(ArtifactError, match="not a release bundle"):
+        Artifact.from_bundle(tmp_path)

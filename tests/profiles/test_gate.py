@@ -350,3 +350,92 @@ def test_several_tta_modes_are_records_the_gate_chooses_among(tmp_path, monkeypa
     with pytest.raises(ValueError, match="'flop' is not a test-time augmentation"):
         run.parse_tta("flip,flop")
     assert run.parse_tta("none, flip,none") == ("none", "flip")
+
+
+def _fake_raw(face_ms: list[float], rss: float, other: float) -> dict:
+    """A latency worker's output with the given face timings (the other series reuse them)."""
+    return {"samples_face_ms": list(face_ms), "samples_frame_ms": [4 * x for x in face_ms],
+            "samples_model_only_ms": [0.5 * x for x in face_ms], "faces": 4, "load_s": 0.1 + rss / 1000,
+            "runtime": {"onnxruntime": "test"}, "rss_baseline_mb": 10.0, "rss_classifier_mb": rss - 5,
+            "rss_peak_mb": rss, "crop": [48, 48], "pipeline": None,
+            "host": {"cpu": "test cpu", "isa": ["avx2"], "machine": "x86_64", "cpu_count": 2, "affinity": [0, 1],
+                     "loadavg_1m": 0.5, "pinned": [0, 1], "other_cpus": other}}
+
+
+def test_interleaved_rounds_take_turns_and_pool(tmp_path, chain, monkeypatch):
+    """``measure_interleaved``: round-major order (every artifact once per round), each round a share of the
+    profile's runs, samples pooled, each round's face median kept, the worst round's memory and load; an
+    artifact whose round fails is not timed again and its result is the error; one round is the plain series."""
+    import numpy as np
+
+    from profiles import measure as meas
+
+    prof = load_profile(write_profile(tmp_path / "p.toml"))
+    calls = []
+
+    def fake_worker(kind, spec, work_dir, tag, timeout):
+        calls.append((tag, spec["measure"], spec["frame"]["frames"]))
+        i = int(tag.rsplit(".r", 1)[1]) if ".r" in tag else 0
+        if "fixture_teacher" in tag and i == 1:
+            raise meas.MeasureError("worker died")
+        return _fake_raw([1.0 + i + 0.01 * k for k in range(20)], rss=30.0 + i, other=0.1 * i)
+
+    monkeypatch.setattr(meas, "_run_worker", fake_worker)
+    jobs = [(chain["int8"], "none"), (chain["teacher"], "none")]
+    got = meas.measure_interleaved(jobs, prof, None, tmp_path / "w", 3)
+    tags = [t for t, _, _ in calls]
+    q, t = meas._tag(chain["int8"], "none"), meas._tag(chain["teacher"], "none")
+    assert tags == [f"{q}.r0", f"{t}.r0", f"{q}.r1", f"{t}.r1", f"{q}.r2"]  # the teacher stops after its failure
+    assert calls[0][1] == {"warmup": 3, "runs": 14, "runs_frame": 14, "max_seconds": 5.0 / 3, "min_runs": 14}
+    assert calls[0][2] == 7  # 20 whole frames over 3 rounds: at least the whole pooled
+    rec, err = got
+    assert isinstance(err, meas.MeasureError) and "worker died" in str(err)
+    L = rec.latency
+    assert L.rounds == 3 and L.face.runs == L.frame.runs == 60
+    assert L.round_face_median_ms == pytest.approx([1.095, 2.095, 3.095])
+    assert L.face.median_ms == pytest.approx(float(np.median([1.0 + i + 0.01 * k for i in range(3)
+                                                              for k in range(20)])))
+    assert L.rss_peak_mb == rec.rss_peak_mb == 32.0 and L.host.other_cpus == pytest.approx(0.2)
+    assert L.load_s == pytest.approx(0.131)  # the median round's
+    assert Measurement.from_dict(rec.to_dict(), "round trip") == rec
+    calls.clear()
+    (one,) = meas.measure_interleaved(jobs[:1], prof, None, tmp_path / "w1", 1)
+    assert [t for t, _, _ in calls] == [q] and calls[0][1]["runs"] == prof.measure.runs
+    assert one.latency.rounds is None and "rounds" not in one.latency.to_dict()  # a plain series, as before
+    with pytest.raises(ValueError, match="rounds"):
+        meas.measure_interleaved(jobs, prof, None, tmp_path / "w0", 0)
+
+
+def test_rounds_must_be_a_whole_number_of_at_least_one(tmp_path, chain, caplog):
+    rc = run.main([str(chain["int8"].path), "--profile", str(write_profile(tmp_path / "p.toml")), "--out",
+                   str(tmp_path / "o"), "--rounds", "0"])
+    assert rc == 2 and "--rounds 0: give a whole number >= 1" in caplog.text
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_profile_run_in_interleaved_rounds_of_a_release_bundle(tmp_path, chain, fer_dir, profiled):
+    """A release bundle folder profiled as its source artifact, its teacher and parent found through the manifest's
+    lineage; ``--rounds 3`` end to end: three real workers per artifact, pooled series as long as one run's, each
+    round's face median in the record, the report says the figures were interleaved."""
+    from export import release
+
+    bundle = release.release(profiled["out"] / "profile.json", tmp_path / "bundle", which="fixture_student_int8")
+    prof = load_profile(write_profile(tmp_path / "p.toml"))
+    out = tmp_path / "out"
+    rc = run.main([str(bundle), "--profile", str(tmp_path / "p.toml"), "--data", str(fer_dir),
+                   "--search", str(chain["teacher"].path.parent), "--out", str(out), "--rounds", "3"])
+    assert rc == 0
+    rep = json.loads((out / "profile.json").read_text())
+    assert [r["name"] for r in rep["artifacts"]] == ["fixture_teacher", "fixture_student", "fixture_student_int8"]
+    q = rep["artifacts"][2]
+    assert q["path"] == str((bundle / "model.onnx").resolve()) and q["sha256"] == chain["int8"].sha256
+    assert q["vs_teacher"]["name"] == "fixture_teacher" and q["vs_parent"]["name"] == "fixture_student"
+    for r in rep["artifacts"]:
+        L = r["latency"]
+        assert L["rounds"] == 3 and len(L["round_face_median_ms"]) == 3
+        assert L["face"]["runs"] >= prof.measure.min_runs and L["pipeline"]["total"]["runs"] >= prof.frame.frames
+        assert sorted(p.name for p in (out / "work").glob(f"*{r['sha256'][:12]}*.latency.spec.json")) == \
+            [f"{r['name']}-{r['sha256'][:12]}.r{i}.latency.spec.json" for i in range(3)]
+    md = (out / "profile.md").read_text()
+    assert "Timed in 3 interleaved rounds" in md and "round medians ms" in md
