@@ -3,8 +3,10 @@
 ``python -m export.quantize --src artifacts/onnx/x.onnx --out artifacts/int8 [--set calibration=\"entropy\"]``
 
 Steps: ``quant_pre_process`` (shape inference + ORT's basic graph optimisations: Conv-BN folding), then QDQ static
-quantization with per-channel int8 weights, calibrated (MinMax, Entropy or Percentile) on ``calib_n`` Training
-faces through the preprocessing contract. Activations are uint8 on x86 (U8S8); ``reduce_range`` (7-bit weights) is
+quantization with per-channel int8 weights, calibrated (MinMax, Entropy or Percentile) on ``calib_n`` training
+faces through the preprocessing contract (by default from the training slice the pipeline's stages train on:
+``calib_split = "train"`` under ``calib_data``; ``"Training"``: the whole split), so this CLI over a pipeline's
+ONNX artifact, with the pipeline's data config, reproduces the pipeline's int8 bytes. Activations are uint8 on x86 (U8S8); ``reduce_range`` (7-bit weights) is
 set when the target ISA has no VNNI, because U8S8 ``vpmaddubsw`` saturates its int16 sums there (ORT's
 documentation). With ``fallback_k > 0`` the per-node sensitivity is measured with ORT's ``qdq_loss_debug`` (SQNR of
 every activation, float model vs QDQ model) and the ``k`` nodes that lose the most SQNR stay float.
@@ -22,7 +24,7 @@ import os
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +32,13 @@ import numpy as np
 import onnx
 from onnxruntime.quantization import CalibrationDataReader
 
-from export.onnx_export import (INPUT_NAME, OUTPUT_NAME, FaceError, read_metadata, real_faces, save_onnx,
+from export.onnx_export import (INPUT_NAME, OUTPUT_NAME, FaceError, read_metadata, save_onnx,
                                 set_metadata, tensor_bytes)
 from ferry import config as cfgio
 from ferry import hostinfo
 from ferry.ort import session
-from ferry.splits import draw_faces
+from ferry.data import load, resolve_data_dir
+from ferry.splits import DataConfig, draw_faces, prepare_source
 from ferry_robot.preprocess import Preprocess
 from models.artifact import Artifact
 from models.predict import OnnxPredictor
@@ -65,6 +68,11 @@ class QuantizeConfig:
     percentile: float = 99.999  # for calibration = "percentile"
     calib_n: int = 512  # Training faces for calibration
     calib_source: str = ""  # FER2013 folder/CSV; "" = $FER2013_DIR
+    # where in calib_source the calibration and agreement faces are drawn from: "train" = the training slice that
+    # calib_data leaves (Training less its validation slice and dropped faces: what the pipeline's stages train
+    # on), "Training" = the whole Training split
+    calib_split: str = "train"
+    calib_data: DataConfig = field(default_factory=DataConfig)  # the split for "train" (its source: calib_source)
     seed: int = 0
     per_channel: bool = True
     fallback_k: int = 0  # keep the k most quantization-sensitive nodes in float (0 = quantize everything)
@@ -86,6 +94,11 @@ class QuantizeConfig:
             errs.append(f"percentile must be in [90, 100], got {self.percentile}")
         if self.calib_n < 1:
             errs.append(f"calib_n must be >= 1, got {self.calib_n}")
+        if self.calib_split not in CALIB_SPLITS:
+            errs.append(f"calib_split must be one of {list(CALIB_SPLITS)}, got {self.calib_split!r}")
+        if self.calib_data.source:
+            errs.append(f"calib_data.source is {self.calib_data.source!r}: the faces' source is calib_source; set "
+                        f"that instead")
         if self.fallback_k < 0:
             errs.append(f"fallback_k must be >= 0, got {self.fallback_k}")
         if self.sensitivity_n < 1:
@@ -101,6 +114,24 @@ class QuantizeConfig:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
+CALIB_SPLITS = ("train", "Training")
+
+
+def calibration_pool(cfg: QuantizeConfig) -> np.ndarray:
+    """The uint8 faces (N, 48, 48) that the calibration and agreement sets are drawn from: ``calib_source``'s
+    training slice under ``calib_data`` (``ferry.splits.prepare_source``, as the pipeline's stages see it) or its
+    whole Training split; FaceError when there is no FER2013 source (never the embedded default's drawn faces)."""
+    path = resolve_data_dir(cfg.calib_source or None)
+    if path is None:
+        raise FaceError("no FER2013 source for the calibration faces: set FER2013_DIR (e.g. ../shared/data/fer2013) "
+                        "or calib_source, or pass faces explicitly")
+    faces = (load(path).split("Training").images if cfg.calib_split == "Training"
+             else prepare_source(replace(cfg.calib_data, source=str(path))).train_x)
+    if len(faces) == 0:
+        raise FaceError(f"{path}: no Training faces to calibrate on (calib_split = {cfg.calib_split!r})")
+    return faces
+
+
 def resolve_target(target: str) -> tuple[str, str, bool]:
     """(target name, activation type, reduce_range) — "host" reads this machine's ISA flags."""
     if target == "host":
@@ -224,8 +255,9 @@ def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_f
     """Quantize the ONNX fp32 artifact ``src`` to int8 (QDQ) in ``out_dir``; returns the int8 Artifact.
 
     ``calib_faces`` / ``eval_faces``: uint8 crops (N, h, w); default: disjoint draws (by ``cfg.seed``) from ``pool``
-    — training faces the caller already holds (the pipeline's prepared split) — or, without one, from FER2013's
-    Training split read from ``calib_source``."""
+    — the faces of :func:`calibration_pool` that the caller already holds (the pipeline's prepared training
+    slice) — or, without one, from :func:`calibration_pool` itself. Either way the record's config says where the
+    faces came from, so quantizing the same source with it again gives the same bytes."""
     from onnxruntime.quantization import quant_pre_process
 
     if src.stage != "onnx":
@@ -235,8 +267,7 @@ def quantize(src: Artifact, cfg: QuantizeConfig, out_dir: str | Path, *, calib_f
     pre = Preprocess.from_dict(src.preprocessing)
     if calib_faces is None or eval_faces is None:
         n_all = cfg.calib_n + max(cfg.sensitivity_n, 0)
-        pool = (real_faces(cfg.calib_source, "Training", n_all + cfg.eval_n, seed=cfg.seed) if pool is None
-                else draw_faces(pool, n_all + cfg.eval_n, seed=cfg.seed))
+        pool = draw_faces(calibration_pool(cfg) if pool is None else pool, n_all + cfg.eval_n, seed=cfg.seed)
         perm = np.random.default_rng(cfg.seed + 1).permutation(len(pool))
         calib_faces = pool[perm[:cfg.calib_n]] if calib_faces is None else calib_faces
         eval_faces = pool[perm[n_all:]] if eval_faces is None else eval_faces

@@ -24,7 +24,9 @@ The whole recipe is typed and checked when it loads — every stage table, ``[pr
 a later stage's table (``[prune.data] source``, ``[export] parity_source``, ``[quantize] calib_source``) and
 ``[prune] cache_epochs = 0`` mean "the recipe's": the data ``[distill]`` resolved, and the distill cache's epochs.
 So that pruning recovery reuses the teacher logits distill cached (same teacher, images, augmentations, seed and
-TTA), ``[prune]`` also takes ``[distill]``'s ``teacher_tta`` when its own is ``""``.
+TTA), ``[prune]`` also takes ``[distill]``'s ``teacher_tta`` when its own is ``""``. ``[quantize.calib_data]`` takes
+the keys it does not set from ``[distill]``'s data (its source is ``calib_source``), so the int8 record names the
+training slice its calibration faces came from.
 
 Inheritance is by key, from what the recipe file says (:func:`recipe_from_dict`), never by comparing a value with
 its default: top-level ``[data]``, ``[aug]`` and ``[loop]`` tables are shared by ``[teacher]``, ``[distill]`` and
@@ -148,6 +150,10 @@ def recipe_from_dict(d: dict, where: str = "recipe") -> Recipe:
     distill, prune = stages["distill"], stages["prune"]
     for k in ("data", "aug"):
         prune[k] = {**_table(distill, k, f"{where} [distill]"), **_table(prune, k, f"{where} [prune]")}
+    quantize = dict(_table(d, "quantize", where))  # calibration faces from distill's training slice, key by key
+    quantize["calib_data"] = {**{k: v for k, v in _table(distill, "data", f"{where} [distill]").items()
+                                 if k != "source"}, **_table(quantize, "calib_data", f"{where} [quantize]")}
+    d["quantize"] = quantize
     seed = _table(distill, "loop", f"{where} [distill]").get("seed")
     if seed is not None and "seed" not in _table(prune, "loop", f"{where} [prune]"):
         prune["loop"] = {**prune.get("loop", {}), "seed": seed}
@@ -258,7 +264,10 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
         faces = draw_faces(prepared().train_x, export_cfg.parity_n) if ours else None
         last = arts["export"] = export(last, export_cfg, out / "onnx", faces=faces)
     if "quantize" in recipe.stages:
-        pool = prepared().train_x if quantize_cfg.calib_source == str(source) else None
+        q = quantize_cfg  # the prepared training slice is the pool when it is the one the config names
+        ours = q.calib_split == "train" and q.calib_source == str(source) and \
+            q.calib_data == replace(recipe.distill.data, source="")
+        pool = prepared().train_x if ours else None
         last = arts["quantize"] = quantize(last, quantize_cfg, out / "int8", pool=pool)
     summary = {k: {"path": str(a.path), "sha256": a.sha256[:12],
                    "test_accuracy": a.metrics.get("test", {}).get("accuracy")} for k, a in arts.items()}

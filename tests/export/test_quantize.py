@@ -129,3 +129,25 @@ def test_quantize_refuses_a_torch_artifact(tmp_path):
     src = tiny_artifact(tmp_path, widths=(8,), depth=1, steps=1)
     with pytest.raises(Q.QuantizationError, match="onnx"):
         Q.quantize(src, _cfg(), tmp_path)
+
+
+def test_calibration_faces_come_from_the_split_the_config_names(tmp_path, monkeypatch):
+    """``calib_split = "train"`` (the default): the training slice ``calib_data`` leaves, the faces the pipeline's
+    stages train on; ``"Training"``: the whole split. The source is ``calib_source`` alone, and without one there
+    are no calibration faces (never the embedded default's drawn ones)."""
+    from ferry import synthetic
+    from ferry.data import load
+    from ferry.splits import DataConfig, prepare_source
+
+    root = synthetic.generate(tmp_path / "emb", train_per_class=10, test_per_class=3)
+    train = Q.calibration_pool(Q.QuantizeConfig(calib_source=str(root), calib_data=DataConfig(val_fraction=0.2)))
+    want = prepare_source(DataConfig(source=str(root), val_fraction=0.2)).train_x
+    assert np.array_equal(train, want)
+    whole = Q.calibration_pool(Q.QuantizeConfig(calib_source=str(root), calib_split="Training"))
+    assert np.array_equal(whole, load(root).split("Training").images) and len(whole) > len(train)
+    monkeypatch.delenv("FER2013_DIR", raising=False)
+    with pytest.raises(E.FaceError, match="calib_source"):
+        Q.calibration_pool(Q.QuantizeConfig())
+    with pytest.raises(ValueError, match="calib_split") as bad:
+        Q.QuantizeConfig(calib_split="val", calib_data=DataConfig(source="/x"))
+    assert "set that instead" in str(bad.value)  # both problems in one error

@@ -47,6 +47,13 @@ def test_recipe_chains_every_stage_with_lineage(tmp_path: Path) -> None:
     assert int8.path.suffix == ".onnx"
     onnx.checker.check_model(str(int8.path))
     assert arts["prune"].metrics["params"] < arts["distill"].metrics["params"]
+    # the int8 record says where its calibration faces came from: quantizing its parent again with that config,
+    # outside the pipeline (no prepared faces handed over), gives the same bytes
+    from export.quantize import QuantizeConfig, quantize
+
+    cfg = cfgio.from_dict(QuantizeConfig, int8.config, "the int8 record")
+    assert (cfg.calib_split, cfg.calib_source) == ("train", str(root))
+    assert quantize(arts["export"], cfg, tmp_path / "again").sha256 == int8.sha256
 
 
 @pytest.mark.slow
@@ -233,6 +240,21 @@ def test_later_stages_inherit_the_recipes_data_and_cache_epochs() -> None:
     p, e, q = stage_configs(own, "/data")
     assert (p.cache_epochs, p.data.source, e.parity_source, q.calib_source) == (2, "/p", "/e", "/q")
     assert own.prune.ratio == p.ratio and own.quantize.calib_n == q.calib_n  # nothing else changes
+
+
+def test_quantize_calibrates_on_the_distill_training_slice_key_by_key() -> None:
+    """``[quantize.calib_data]`` takes the keys it does not set from ``[distill]``'s data (the shared ``[data]``
+    included), never its source (that is ``calib_source``), so the int8 record names its calibration slice."""
+    from dataclasses import replace
+
+    r = recipe_from_dict({"data": {"val_fraction": 0.2, "source": "/d"}, "distill": {"data": {"seed": 3}}})
+    assert r.quantize.calib_split == "train"
+    assert r.quantize.calib_data == replace(r.distill.data, source="") and r.quantize.calib_data.seed == 3
+    own = recipe_from_dict({"distill": {"data": {"seed": 3, "val_fraction": 0.2}},
+                            "quantize": {"calib_data": {"seed": 0}}})
+    assert (own.quantize.calib_data.seed, own.quantize.calib_data.val_fraction) == (0, 0.2)
+    with pytest.raises(cfgio.ConfigError, match="calib_source"):
+        recipe_from_dict({"quantize": {"calib_data": {"source": "/x"}}})
 
 
 def test_prune_takes_the_distill_caches_tta_aug_split_and_seed() -> None:
