@@ -6,10 +6,11 @@ Steps: ``quant_pre_process`` (shape inference + ORT's basic graph optimisations:
 quantization with per-channel int8 weights, calibrated (MinMax, Entropy or Percentile) on ``calib_n`` training
 faces through the preprocessing contract (by default from the training slice the pipeline's stages train on:
 ``calib_split = "train"`` under ``calib_data``; ``"Training"``: the whole split), so this CLI over a pipeline's
-ONNX artifact, with the pipeline's data config, reproduces the pipeline's int8 bytes. Activations are uint8 on x86 (U8S8); ``reduce_range`` (7-bit weights) is
-set when the target ISA has no VNNI, because U8S8 ``vpmaddubsw`` saturates its int16 sums there (ORT's
-documentation). With ``fallback_k > 0`` the per-node sensitivity is measured with ORT's ``qdq_loss_debug`` (SQNR of
-every activation, float model vs QDQ model) and the ``k`` nodes that lose the most SQNR stay float.
+ONNX artifact, with the pipeline's data config, reproduces the pipeline's int8 bytes. Activations are uint8 on x86
+(U8S8); ``reduce_range`` (7-bit weights) is set when the target ISA has no VNNI, because U8S8 ``vpmaddubsw``
+saturates its int16 sums there (ORT's documentation). With ``fallback_k > 0`` the per-node sensitivity is
+measured with ORT's ``qdq_loss_debug`` (SQNR of every activation, float model vs QDQ model) and the ``k`` nodes that
+lose the most SQNR stay float.
 
 The record says whether int8 is actually faster than its own fp32 on this machine (median latency, 2 threads,
 batch 1) and how often it agrees with it on held-out training faces; a slower int8 is logged as a warning and
