@@ -86,13 +86,6 @@ def parse_tta(text: str) -> tuple[str, ...]:
     return modes
 
 
-def check_rounds(rounds: int) -> int:
-    """``--rounds``: a whole number >= 1; ValueError names the bad one."""
-    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
-        raise ValueError(f"--rounds {rounds!r}: give a whole number >= 1 (1 = one series per artifact)")
-    return rounds
-
-
 def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Path | None, out_dir: Path,
                       profile_path: Path | None = None, command: str | None = None,
                       tta: str | tuple[str, ...] = "none", embedded: bool = False,
@@ -106,7 +99,6 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
     pass, so no timing follows minutes of a torch teacher's full-load evaluation. ``rounds`` > 1 times the records
     in that many interleaved rounds (``profiles.measure.measure_interleaved``), so records that are compared with
     each other (two graphs near a latency limit) carry the same drift; 1 times each record in one series."""
-    check_rounds(rounds)
     from tqdm import tqdm
 
     modes = parse_tta(tta) if isinstance(tta, str) else tuple(tta)
@@ -114,15 +106,7 @@ def profile_artifacts(arts: list[Artifact], profile: RobotProfile, data_dir: Pat
     arts = sorted(arts, key=lambda a: (len(a.lineage), a.name))  # teachers first, then their descendants
     jobs = [(a, m) for a in arts for m in modes]
     measured: dict[tuple[str, str], Measurement] = {}
-    if rounds == 1:
-        timed = []
-        for art, mode in tqdm(jobs, desc="profile: latency", unit="run", file=sys.stderr):
-            try:
-                timed.append(meas.measure_latency(art, profile, data_dir, work, mode))
-            except meas.MeasureError as e:
-                timed.append(e)
-    else:  # every artifact once per round, in turn: drift falls on all alike
-        timed = meas.measure_interleaved(jobs, profile, data_dir, work, rounds, progress=True)
+    timed = meas.measure_interleaved(jobs, profile, data_dir, work, rounds, progress=True)
     for (art, mode), r in zip(jobs, timed):
         if isinstance(r, meas.MeasureError):  # one broken artifact must not hide the others' figures
             log.error("profile: %s (tta %s): %s", art.name, mode, r)
@@ -196,13 +180,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=1, help="time the artifacts in this many interleaved rounds: "
                     "each round times every artifact (and mode) once in turn, in a fresh process, with 1/ROUNDS of "
                     "the profile's runs, and the rounds' samples are pooled, so drift on a shared host falls on all "
-                    "alike (use 3-5 to compare graphs near a latency limit); default 1: one series each")
+                    "alike (to compare graphs near a latency limit on a shared host, 20: 5 did not spread this project's "
+                    "EPYC's drift, BENCHMARKS); default 1: one series each")
     ap.add_argument("--peers", metavar="FILE", help="bench_peers.py --json-out file: the peer's rows in the report")
     args = ap.parse_args(argv)
     setup_logging()
     try:
         modes = parse_tta(args.tta)
-        check_rounds(args.rounds)
+        if args.rounds < 1:
+            raise ValueError(f"--rounds {args.rounds}: give a whole number >= 1 (1 = one series per artifact)")
         profile = load_profile(args.profile)
         data_dir = resolve_data_dir(args.data)
         embedded = data_dir is None

@@ -315,7 +315,8 @@ def test_several_tta_modes_are_records_the_gate_chooses_among(tmp_path, monkeypa
         a = record(accuracy__accuracy=point, accuracy__ci98_low=low).accuracy
         return replace(rec, accuracy=a, preds=str(path))
 
-    monkeypatch.setattr(meas, "measure_latency", fake_latency)
+    monkeypatch.setattr(meas, "measure_interleaved", lambda jobs, profile, data_dir, work, rounds, progress:
+                        [fake_latency(art, profile, data_dir, work, mode) for art, mode in jobs])
     monkeypatch.setattr(meas, "add_accuracy", fake_accuracy)
     for prof, want in ((TIAGO, "flip"), (crowd, "none")):
         calls.clear()
