@@ -166,9 +166,10 @@ class Host(_Record):
     OMIT_NONE = ("cores_requested", "pinned", "other_cpus")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Timing(_Record):
-    """A series of timings (``ferry.stats.latency_summary``): percentiles and a distribution-free CI of the p95."""
+    """A series of timings (``ferry.stats.latency_summary``): percentiles and a distribution-free CI of the p95;
+    timed in interleaved rounds, also the p95's round-bootstrap CI (rounds resampled whole: drift included)."""
     runs: int
     median_ms: float
     p95_ms: float
@@ -179,9 +180,13 @@ class Timing(_Record):
     p95_ci95_low_ms: float
     p95_ci95_high_ms: float
     p95_rel_halfwidth: float
+    p95_round_ci95_low_ms: float | None = None  # None: one round (``ferry.stats.round_bootstrap_p95_ci``)
+    p95_round_ci95_high_ms: float | None = None
+
+    OMIT_NONE = ("p95_round_ci95_low_ms", "p95_round_ci95_high_ms")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FrameTiming(Timing):
     """Batch-N timings: one call classifies ``faces`` crops."""
     faces: int

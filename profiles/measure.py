@@ -552,13 +552,16 @@ def _pool_rounds(raws: list[dict[str, Any]]) -> dict[str, Any]:
            else [x for r in raws for x in r["samples_model_only_ms"]],
            "load_s": float(np.median([r["load_s"] for r in raws])),
            **{k: max(r[k] for r in raws) for k in ("rss_baseline_mb", "rss_classifier_mb", "rss_peak_mb")},
-           "rounds": len(raws), "round_face_median_ms": [float(np.median(r["samples_face_ms"])) for r in raws]}
+           "rounds": len(raws), "round_face_median_ms": [float(np.median(r["samples_face_ms"])) for r in raws],
+           "round_runs": {k: [len(r[f"samples_{k}_ms"]) for r in raws] for k in ("face", "frame", "model_only")
+                          if first[f"samples_{k}_ms"] is not None}}
     worst = max(raws, key=lambda r: (r["host"].get("other_cpus") or 0.0, r["host"]["loadavg_1m"]))
     out["host"] = {**first["host"], **{k: worst["host"][k] for k in ("other_cpus", "loadavg_1m") if k in worst["host"]}}
     if first.get("pipeline"):
         pls = [r["pipeline"] for r in raws]
         out["pipeline"] = {**pls[0], "samples_ms": {k: [x for p in pls for x in p["samples_ms"][k]]
                                                     for k in pls[0]["samples_ms"]},
+                           "round_runs": {k: [len(p["samples_ms"][k]) for p in pls] for k in pls[0]["samples_ms"]},
                            "detected_mean": float(np.mean([p["detected_mean"] for p in pls]))}
     return out
 
@@ -605,13 +608,15 @@ def _summarise_latency(raw: dict[str, Any], timings_path: Path, where: str) -> L
     only = raw.pop("samples_model_only_ms")
     pl = raw.get("pipeline")
     stages = {k: np.asarray(v) for k, v in pl.pop("samples_ms").items()} if pl else {}
+    runs = raw.pop("round_runs", {})  # interleaved rounds: each series' run count per round, for the round CI
+    stage_runs = pl.pop("round_runs", {}) if pl else {}
     np.savez(timings_path, face=face, frame=frame, model_only=np.asarray(only if only is not None else []),
              **{f"pipeline_{k}": v for k, v in stages.items()})
-    raw["face"] = latency_summary(face)
-    raw["frame"] = {**latency_summary(frame), "faces": raw.pop("faces")}
-    raw["face_model_only"] = latency_summary(np.asarray(only)) if only is not None else None
+    raw["face"] = latency_summary(face, runs.get("face"))
+    raw["frame"] = {**latency_summary(frame, runs.get("frame")), "faces": raw.pop("faces")}
+    raw["face_model_only"] = latency_summary(np.asarray(only), runs.get("model_only")) if only is not None else None
     if pl:
-        raw["pipeline"] = {**{k: latency_summary(v) for k, v in stages.items()}, **pl}
+        raw["pipeline"] = {**{k: latency_summary(v, stage_runs.get(k)) for k, v in stages.items()}, **pl}
     raw["timings"] = str(timings_path)
     return _parse(Latency, raw, where)
 

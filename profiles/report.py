@@ -257,22 +257,26 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
     if rounds > 1:
         lines += [f"Timed in {rounds} interleaved rounds: each round timed every record once in turn, in a fresh "
                   "process, and a record's figures pool its rounds, so host drift falls on all records alike. "
-                  "\"round medians\" is the range of its per-round face medians: the drift the pooling spread.", ""]
+                  "\"round medians\" is the range of its per-round face medians: the drift the pooling spread. "
+                  "The order-statistic CI of the p95 treats every run as independent; \"p95 CI over rounds\" "
+                  "resamples whole rounds (a cluster bootstrap), so it holds the drift between rounds too.", ""]
     lines += ["| Model | face runs | face p95 95% CI ms | model-only p95 ms | frame runs | load s | other processes' "
-              "CPUs / load avg (1 min) |" + (" round medians ms |" if rounds > 1 else ""),
-              "|---|---|---|---|---|---|---|" + ("---|" if rounds > 1 else "")]
+              "CPUs / load avg (1 min) |" + (" round medians ms | face p95 CI over rounds ms |" if rounds > 1 else ""),
+              "|---|---|---|---|---|---|---|" + ("---|---|" if rounds > 1 else "")]
     for r in report.artifacts:
         L = r.latency
         if L is None:
             lines.append(f"| {_shown(report, r)} | not measured: {(r.error or '?').splitlines()[0][:120]} | | | | | |"
-                         + (" |" if rounds > 1 else ""))
+                         + (" | |" if rounds > 1 else ""))
             continue
         mo = L.face_model_only
         rm = L.round_face_median_ms
         lines.append(f"| {_shown(report, r)} | {L.face.runs} | [{L.face.p95_ci95_low_ms:.2f}, {L.face.p95_ci95_high_ms:.2f}] "
                      f"| {_f(mo and mo.p95_ms, '.2f')} | {L.frame.runs} | {L.load_s:.2f} | "
                      f"{_f(L.host.other_cpus, '.2f')} / {L.host.loadavg_1m} |"
-                     + ((f" {min(rm):.2f}–{max(rm):.2f} ({len(rm)}) |" if rm else " – |") if rounds > 1 else ""))
+                     + ((f" {min(rm):.2f}–{max(rm):.2f} ({len(rm)}) |" if rm else " – |")
+                        + (f" [{L.face.p95_round_ci95_low_ms:.2f}, {L.face.p95_round_ci95_high_ms:.2f}] |"
+                           if L.face.p95_round_ci95_low_ms is not None else " – |") if rounds > 1 else ""))
     fs = p.get("frame") or {}
     if fs.get("rate_hz"):
         w, h = fs["size"]

@@ -99,6 +99,28 @@ def test_latency_summary():
     assert s["p95_rel_halfwidth"] < 0.1  # 1000 runs: a stable p95
     with pytest.raises(ValueError, match=">= 20"):
         stats.latency_summary(x[:5])
+    assert "p95_round_ci95_low_ms" not in s and "p95_round_ci95_low_ms" not in stats.latency_summary(x, [1000])
+
+
+def test_round_bootstrap_ci_of_the_p95_holds_the_drift_between_rounds():
+    """Twenty rounds of 50 runs. Drawn alike, the round CI and the order-statistic CI both hold the p95 and are of
+    one size; with each round's level drifting (as a shared host does), the runs are not independent, the
+    order-statistic CI stays narrow, and only the round CI widens to the spread of the rounds' p95s."""
+    rng = np.random.default_rng(1)
+    alike = 0.6 + rng.gamma(4.0, 0.02, 1000)  # a face's timings: a tight body (sd 0.04 ms) and a right tail
+    s = stats.latency_summary(alike, [50] * 20)
+    assert s["p95_round_ci95_low_ms"] <= s["p95_ms"] <= s["p95_round_ci95_high_ms"]
+    iid_w, round_w = s["p95_ci95_high_ms"] - s["p95_ci95_low_ms"], s["p95_round_ci95_high_ms"] - s["p95_round_ci95_low_ms"]
+    assert 0.4 < round_w / iid_w < 2.5
+    drift = alike + np.repeat(rng.normal(0.0, 0.1, 20), 50)  # each round's own level, as on the EPYC
+    d = stats.latency_summary(drift, [50] * 20)
+    d_iid = d["p95_ci95_high_ms"] - d["p95_ci95_low_ms"]
+    assert d["p95_round_ci95_high_ms"] - d["p95_round_ci95_low_ms"] > 2 * d_iid
+    assert stats.round_bootstrap_p95_ci(drift, [50] * 20) == stats.round_bootstrap_p95_ci(drift, [50] * 20)  # seeded
+    with pytest.raises(ValueError, match="summing to the 1000 samples"):
+        stats.round_bootstrap_p95_ci(drift, [50] * 19)
+    with pytest.raises(ValueError, match=">= 2 positive"):
+        stats.round_bootstrap_p95_ci(drift, [1000])
 
 
 def test_paired_matches_items_by_key(tmp_path):

@@ -394,6 +394,11 @@ def test_interleaved_rounds_take_turns_and_pool(tmp_path, chain, monkeypatch):
     L = rec.latency
     assert L.rounds == 3 and L.face.runs == L.frame.runs == 60
     assert L.round_face_median_ms == pytest.approx([1.095, 2.095, 3.095])
+    # rounds 1.0-1.19, 2.0-2.19, 3.0-3.19 ms: the iid order-statistic CI sits in the top round; resampling whole
+    # rounds reaches down to a draw of the fastest ones, so the drift is in the interval
+    assert L.face.p95_ci95_low_ms > 3.0 and L.face.p95_round_ci95_low_ms < 2.2
+    assert L.face.p95_round_ci95_low_ms <= L.face.p95_ms <= L.face.p95_round_ci95_high_ms <= 3.19
+    assert L.frame.p95_round_ci95_low_ms is not None
     assert L.face.median_ms == pytest.approx(float(np.median([1.0 + i + 0.01 * k for i in range(3)
                                                               for k in range(20)])))
     assert L.rss_peak_mb == rec.rss_peak_mb == 32.0 and L.host.other_cpus == pytest.approx(0.2)
@@ -403,6 +408,7 @@ def test_interleaved_rounds_take_turns_and_pool(tmp_path, chain, monkeypatch):
     (one,) = meas.measure_interleaved(jobs[:1], prof, None, tmp_path / "w1", 1)
     assert [t for t, _, _ in calls] == [q] and calls[0][1]["runs"] == prof.measure.runs
     assert one.latency.rounds is None and "rounds" not in one.latency.to_dict()  # a plain series, as before
+    assert one.latency.face.p95_round_ci95_low_ms is None and "p95_round_ci95_low_ms" not in one.latency.face.to_dict()
     with pytest.raises(ValueError, match="rounds"):
         meas.measure_interleaved(jobs, prof, None, tmp_path / "w0", 0)
 
@@ -435,8 +441,10 @@ def test_profile_run_in_interleaved_rounds_of_a_release_bundle(tmp_path, chain, 
     for r in rep["artifacts"]:
         L = r["latency"]
         assert L["rounds"] == 3 and len(L["round_face_median_ms"]) == 3
+        assert L["face"]["p95_round_ci95_low_ms"] <= L["face"]["p95_ms"] <= L["face"]["p95_round_ci95_high_ms"]
+        assert L["pipeline"]["total"]["p95_round_ci95_high_ms"] >= L["pipeline"]["total"]["p95_ms"]
         assert L["face"]["runs"] >= prof.measure.min_runs and L["pipeline"]["total"]["runs"] >= prof.frame.frames
         assert sorted(p.name for p in (out / "work").glob(f"*{r['sha256'][:12]}*.latency.spec.json")) == \
             [f"{r['name']}-{r['sha256'][:12]}.r{i}.latency.spec.json" for i in range(3)]
     md = (out / "profile.md").read_text()
-    assert "Timed in 3 interleaved rounds" in md and "round medians ms" in md
+    assert "Timed in 3 interleaved rounds" in md and "round medians ms" in md and "p95 CI over rounds" in md
