@@ -5,11 +5,13 @@
 #   FER2013_DIR=../shared/data/fer2013 [TTA=flip,none] bash benchmarks/bench_front.sh [OUT=reports/front]
 # TTA: the modes every artifact is measured under (default flip, as the robot runs the release; "flip,none" gives
 # each artifact both points of the front, about twice the time); the profile goes to OUT/profile_<modes>.
+# ROUNDS: interleaved latency rounds (profiles.run --rounds; default 1; 20 on a shared host whose speed drifts).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${1:-reports/front}
 TTA=${TTA:-flip}
+ROUNDS=${ROUNDS:-1}
 A=$OUT/artifacts
 : "${FER2013_DIR:?set FER2013_DIR to the FER2013 folder}"
 mkdir -p "$A"
@@ -19,6 +21,9 @@ CKPTS=(
   # issue 19's students still training (recipes/fer2013_ens_context_{long,prunekd,resnet}.toml): measured once their
   # checkpoints are committed under models/reference/, skipped (and said so) before
   fer_vgg_w48.fer2013.pruned30.ens3kd.context60            # 60 KD epochs over 20 cached augmentations
+  fer_vgg_w48.fer2013.pruned30.ens3kd.context60.pruned12.kd25  # fast artifact, fourth try: 12.5 % more, 25 KD epochs
+  fer_vgg_w48.fer2013.pruned30.ens3kd.context60.pruned25.kd40  # fast artifact, third try: 25 % more, 40 KD epochs
+  fer_vgg_w48.fer2013.pruned30.ens3kd.context60.pruned25       # fast artifact, second try: 25 % more, 2 x 10 recovery
   fer_vgg_w48.fer2013.ens3kd.context                       # the unpruned w48 distilled (264 M MACs)
   fer_vgg_w48.fer2013.ens3kd.context.pruned30              # ... then pruned 30 %: "prune the KD student"
   fer_resnet_w32.fer2013.ens3kd.context.pruned40           # the ResNet family, distilled then pruned 40 %
@@ -45,4 +50,4 @@ for c in "${CKPTS[@]}"; do
   ARTS+=("$A/$c.onnx" "$A/$c.int8.onnx")
 done
 $PY -m profiles.run "${ARTS[@]}" models/reference/fer_vgg_w48.fer2013.safetensors --search models/reference \
-  --data "$FER2013_DIR" --tta "$TTA" --out "$OUT/profile_${TTA//,/_}"
+  --data "$FER2013_DIR" --tta "$TTA" --rounds "$ROUNDS" --out "$OUT/profile_${TTA//,/_}"
