@@ -141,12 +141,12 @@ def per_class_recall_ci(cm: np.ndarray, z: float = Z98) -> list[dict[str, float 
     return out
 
 
-def latency_summary(samples_ms: np.ndarray, rounds: Sequence[int] | None = None) -> dict[str, float | int]:
+def latency_summary(samples_ms: np.ndarray, round_runs: Sequence[int] | None = None) -> dict[str, float | int]:
     """Median, p95, p99, mean, min, max of timings (ms) and a distribution-free 95 % CI of the p95.
 
     The p95's interval comes from ``scipy.stats.quantile_test`` (order statistics, exact binomial), so
     ``p95_ci95_high / p95 - 1`` says whether the run count was enough for a stable p95. It treats the runs as
-    independent, which a drifting host makes them not: ``rounds`` (the run count of each interleaved round, in
+    independent, which a drifting host makes them not: ``round_runs`` (the run count of each interleaved round, in
     order, summing to the sample count) adds ``p95_round_ci95_{low,high}_ms``, a 95 % percentile bootstrap that
     resamples whole rounds (:func:`round_bootstrap_p95_ci`), so the between-round variance is in the interval.
     """
@@ -160,21 +160,21 @@ def latency_summary(samples_ms: np.ndarray, rounds: Sequence[int] | None = None)
     out = {"runs": int(x.size), "median_ms": p50, "p95_ms": p95, "p99_ms": p99, "mean_ms": float(x.mean()),
            "min_ms": float(x.min()), "max_ms": float(x.max()), "p95_ci95_low_ms": lo, "p95_ci95_high_ms": hi,
            "p95_rel_halfwidth": (hi - lo) / (2 * p95) if p95 > 0 else float("nan")}
-    if rounds is not None and len(rounds) > 1:
-        out["p95_round_ci95_low_ms"], out["p95_round_ci95_high_ms"] = round_bootstrap_p95_ci(x, rounds)
+    if round_runs is not None and len(round_runs) > 1:
+        out["p95_round_ci95_low_ms"], out["p95_round_ci95_high_ms"] = round_bootstrap_p95_ci(x, round_runs)
     return out
 
 
-def round_bootstrap_p95_ci(samples_ms: np.ndarray, rounds: Sequence[int], n_resamples: int = 2000,
+def round_bootstrap_p95_ci(samples_ms: np.ndarray, round_runs: Sequence[int], n_resamples: int = 2000,
                            seed: int = 0) -> tuple[float, float]:
-    """95 % CI of the p95 of ``samples_ms`` timed in interleaved rounds of ``rounds[i]`` runs each: a cluster
+    """95 % CI of the p95 of ``samples_ms`` timed in interleaved rounds of ``round_runs[i]`` runs each: a cluster
     bootstrap (``scipy.stats.bootstrap``, percentile method) that draws whole rounds with replacement and takes the
     p95 of their pooled runs. Runs within a round share its host state (clock, neighbours' load, cache), so the
     rounds, not the runs, are the independent draws; with few rounds the interval is wide, as it should be."""
     x = np.asarray(samples_ms, dtype=float)
-    sizes = [int(n) for n in rounds]
+    sizes = [int(n) for n in round_runs]
     if len(sizes) < 2 or min(sizes) < 1 or sum(sizes) != x.size:
-        raise ValueError(f"rounds must be >= 2 positive run counts summing to the {x.size} samples, got {sizes}")
+        raise ValueError(f"round_runs must be >= 2 positive run counts summing to the {x.size} samples, got {sizes}")
     parts = np.split(x, np.cumsum(sizes)[:-1])
 
     def p95_of(idx: np.ndarray) -> float:
