@@ -39,9 +39,10 @@ def test_every_step_runs_on_the_cpu_and_the_long_runs_come_back_as_records(tmp_p
     out = tmp_path / "out"
     env = dict(os.environ, FER2013_DIR=str(data), FERRY_CACHE_DIR=str(tmp_path / "cache"))
     cmd = [sys.executable, "benchmarks/gpu_check.py", "--out", str(out), "--budget-s", "400", "--probe-epochs", "2",
-           "--parity-n", "24", "--threads", "1", "--set", "model.model_kwargs={widths=[8,16],depth=1}",
-           "--set", "loop.epochs=3", "--set", "loop.batch_size=16"]  # widths 8+: torch 2.14.1 segfaults in a
-    # fer_resnet backward with a 4-channel stage on this CPU (seen 2026-12-21, before and after this script)
+           "--parity-n", "24", "--threads", "1", "--set", "model.model_kwargs={widths=[16,32],depth=1}",
+           "--set", "loop.epochs=3", "--set", "loop.batch_size=16"]  # widths 16+: torch 2.14.1 segfaults in a
+    # channels_last fer_resnet step with a 4-channel stage on the AVX2 EPYC (2026-12-21) and with a 4- or 8-channel
+    # stage on the AVX-512 EPYC (2026-12-24; 16 and 32 run), in the trainer and in a bare loop alike
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     steps = json.loads((out / "gpu_check.json").read_text())["steps"]
