@@ -269,14 +269,15 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
             lines.append(f"| {_shown(report, r)} | not measured: {(r.error or '?').splitlines()[0][:120]} | | | | | |"
                          + (" | |" if rounds > 1 else ""))
             continue
-        mo = L.face_model_only
-        rm = L.round_face_median_ms
-        lines.append(f"| {_shown(report, r)} | {L.face.runs} | [{L.face.p95_ci95_low_ms:.2f}, {L.face.p95_ci95_high_ms:.2f}] "
+        mo, rm, f = L.face_model_only, L.round_face_median_ms, L.face
+        by_round = ""
+        if rounds > 1:
+            by_round = (f" {min(rm):.2f}–{max(rm):.2f} ({len(rm)}) |" if rm else " – |") + (
+                f" [{f.p95_round_ci95_low_ms:.2f}, {f.p95_round_ci95_high_ms:.2f}] |"
+                if f.p95_round_ci95_low_ms is not None else " – |")
+        lines.append(f"| {_shown(report, r)} | {f.runs} | [{f.p95_ci95_low_ms:.2f}, {f.p95_ci95_high_ms:.2f}] "
                      f"| {_f(mo and mo.p95_ms, '.2f')} | {L.frame.runs} | {L.load_s:.2f} | "
-                     f"{_f(L.host.other_cpus, '.2f')} / {L.host.loadavg_1m} |"
-                     + ((f" {min(rm):.2f}–{max(rm):.2f} ({len(rm)}) |" if rm else " – |")
-                        + (f" [{L.face.p95_round_ci95_low_ms:.2f}, {L.face.p95_round_ci95_high_ms:.2f}] |"
-                           if L.face.p95_round_ci95_low_ms is not None else " – |") if rounds > 1 else ""))
+                     f"{_f(L.host.other_cpus, '.2f')} / {L.host.loadavg_1m} |" + by_round)
     fs = p.get("frame") or {}
     if fs.get("rate_hz"):
         w, h = fs["size"]
