@@ -13,6 +13,12 @@ folder that has none of its own, so a clean clone continues where the last sessi
     nox -s distill -- --recipe recipes/fer2013_ens_context_long.toml \\
         --resume-from models/reference/resume/fer2013_ens_context_long      # next session, a clean clone
 
+``weights`` writes the model of a state's last epoch as a checkpoint of its own (the run's best checkpoint's card
+with that epoch and its validation accuracy), e.g. to branch a new schedule off an unfinished run through a recipe's
+``model.pretrained`` (a learning-rate decay from the middle of a long one):
+
+    python -m optimize.state weights models/reference/resume/vgg48_crop300 models/reference/fer_vgg_w48.crop300.e150.safetensors
+
 A restored state is trusted no more than any resume state: the trainer checks its files, epoch and fingerprint
 (config, data, teachers) before it continues, and a state of another config is one line naming it and the fix.
 """
@@ -219,6 +225,63 @@ def restore(src: Path, run: Path) -> list[Path]:
     return copied
 
 
+def weights(state: Path, out: Path) -> Path:
+    """Write the model of the last epoch of the training state in ``state`` (a work folder, or a run or kept folder
+    with one work folder holding a resume state) to ``out``: a ferry checkpoint with the card of the folder's best
+    checkpoint, its ``epoch`` and ``val_acc`` those of the last epoch, and ``weights_of`` naming the resume state;
+    plus an Artifact record beside it (unfinished, role: the last epoch's weights). Returns ``out``."""
+    import torch
+    from safetensors import safe_open
+
+    from models import checkpoint
+    from models.artifact import Artifact
+
+    state, out = Path(state), Path(out)
+    works = [state] if (state / RESUME).is_file() else [w for w in work_folders(state) if (w / RESUME).is_file()]
+    if len(works) != 1:
+        raise StateError(f"{state}: {'no' if not works else len(works)} training states with a {RESUME} under it; "
+                         f"name the one work folder whose last epoch to write"
+                         + (f" ({', '.join(str(w) for w in works)})" if works else ""))
+    work = works[0]
+    best = work / BEST
+    if not best.is_file():
+        raise StateError(f"{work}: no {BEST} beside its {RESUME}, so no card says what model it holds (a prune "
+                         "step's recovery keeps its best in memory; use the step's checkpoint instead)")
+    if out.suffix != ".safetensors":
+        raise StateError(f"{out}: the checkpoint to write must be a .safetensors file")
+    meta = read_resume_meta(work / RESUME)
+    tensors: dict[str, torch.Tensor] = {}
+    for name in [RESUME, *meta["parts"]]:
+        if not (work / name).is_file():
+            raise StateError(f"{work / RESUME}: its part {name} is missing; restore the whole state first")
+        with safe_open(str(work / name), framework="pt") as f:
+            tensors.update({k[6:]: f.get_tensor(k) for k in f.keys() if k.startswith("model.")})
+    model, card = checkpoint.load_model(best)
+    try:
+        model.load_state_dict(tensors, strict=True)
+    except RuntimeError as e:
+        raise StateError(f"{work / RESUME}: its model does not fit the card of {best} "
+                         f"({str(e).splitlines()[0][:160]})") from None
+    st = meta["state"]
+    last = st["history"][-1] if st["history"] else {}
+    card = {**card, "epoch": st["epoch"], "val_acc": last.get("val_acc"),
+            "weights_of": {"resume_state": str(work / RESUME), "sha256": _sha(work / RESUME), "epoch": st["epoch"],
+                           "best_epoch": st["best_epoch"], "best_val_acc": st["best_acc"]}}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    checkpoint.save_model(out, model, card)
+    fp = meta["extra"].get("fingerprint", {})
+    cfg = fp.get("config", {}) if isinstance(fp.get("config"), dict) else {}
+    Artifact.create(name=f"{cfg.get('name') or work.parent.name}.e{st['epoch']:04d}", stage="teacher", path=out,
+                    config=cfg, preprocessing=card["preprocessing"], labels=card.get("labels"),
+                    metrics={"unfinished": True, "role": f"the weights of epoch {st['epoch']} (the last of the "
+                             "state), not its best", "epoch": st["epoch"], "val_acc": last.get("val_acc"),
+                             "history": st["history"], "data_hash": fp.get("data"),
+                             "weights_of": card["weights_of"]}).save()
+    log.info("state: wrote the weights of epoch %d of %s -> %s (val %.4f; best %.4f at %d)", st["epoch"], work, out,
+             last.get("val_acc", float("nan")), st["best_acc"], st["best_epoch"])
+    return out
+
+
 def _which_newer(here: Path, kept: Path) -> str:
     try:
         a = read_resume_meta(here / RESUME)["state"]["epoch"]
@@ -242,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("restore", help="copy a kept state into a run's out folder that has none")
     r.add_argument("kept", type=Path, help=f"a kept state, e.g. {STATE_ROOT}/fer2013_ens_context_long")
     r.add_argument("run", type=Path, help="the run's out folder")
+    w = sub.add_parser("weights", help="write the model of a state's last epoch as a checkpoint (with a record)")
+    w.add_argument("state", type=Path, help="a work folder, or a run or kept folder with one training state")
+    w.add_argument("out", type=Path, help="the .safetensors checkpoint to write")
     args = ap.parse_args(argv)
     cfgio.setup_logging()
     try:
@@ -249,6 +315,8 @@ def main(argv: list[str] | None = None) -> int:
             about = {"recipe": args.recipe} if args.recipe else {}
             files = keep(args.run, args.to, **about)
             print(f"kept {len(files)} files in {args.to or STATE_ROOT / args.run.name}; commit them with git add")
+        elif args.cmd == "weights":
+            print(f"wrote {weights(args.state, args.out)}")
         else:
             files = restore(args.kept, args.run)
             print(f"restored {len(files)} files into {args.run}")

@@ -123,3 +123,41 @@ def test_a_prune_steps_recovery_folder_is_left_out_once_its_step_is_done(tmp_pat
     (tmp_path / "run" / "student" / "work.keeping" / "resume.safetensors").write_bytes(b"")
     assert [p.relative_to(tmp_path / "run").as_posix() for p in state.work_folders(tmp_path / "run")] == [
         "pruned/work", "pruned/work/recover2"]
+
+
+def test_weights_writes_the_last_epoch_not_the_best_and_a_recipe_can_start_from_it(tmp_path: Path,
+                                                                                    monkeypatch) -> None:
+    from models import pretrained
+
+    monkeypatch.setattr(trainer, "RESUME_PART_BYTES", 2_000)  # model tensors spill into part files too
+    work = tmp_path / "run" / "teacher" / "work"
+    last = _fit(work, 3)
+    meta = trainer.read_resume_meta(work / "resume.safetensors")
+    assert meta["parts"], "the test needs a state in parts"
+    out = state.weights(tmp_path / "run", tmp_path / "e3.safetensors")  # the run folder names its one state
+    model, card = checkpoint.load_model(out)
+    for k, v in last.state_dict().items():
+        torch.testing.assert_close(model.state_dict()[k], v, rtol=0, atol=0, msg=k)
+    hist = meta["state"]["history"]
+    assert card["epoch"] == 3 and card["val_acc"] == hist[-1]["val_acc"]
+    assert card["weights_of"]["best_epoch"] == meta["state"]["best_epoch"]
+    art = Artifact.load(out)  # the record verifies the file
+    assert art.metrics["unfinished"] is True and art.metrics["epoch"] == 3 and art.name == "tiny.student.e0003"
+
+    fresh = registry.build("fer_vgg", widths=(4, 8), depth=1)
+    rec = pretrained.load_pretrained(fresh, str(out), "fer_vgg")  # a recipe's model.pretrained = that file
+    assert rec["n_loaded"] == rec["n_source"] == len(last.state_dict()) and not rec["reinitialised"]
+    for k, v in last.state_dict().items():
+        torch.testing.assert_close(fresh.state_dict()[k], v, rtol=0, atol=0, msg=k)
+
+
+def test_weights_refuses_a_folder_without_one_state_a_card_or_a_safetensors_name(tmp_path: Path) -> None:
+    with pytest.raises(state.StateError, match="no training states"):
+        state.weights(tmp_path, tmp_path / "w.safetensors")
+    work = tmp_path / "run" / "work"
+    _fit(work, 1)
+    with pytest.raises(state.StateError, match="must be a .safetensors"):
+        state.weights(work, tmp_path / "w.pth")
+    (work / "best.safetensors").unlink()
+    with pytest.raises(state.StateError, match="no best.safetensors"):
+        state.weights(work, tmp_path / "w.safetensors")
