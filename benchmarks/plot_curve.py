@@ -13,6 +13,9 @@ projection of the time left at the median epoch's cost, and every epoch's row). 
 draws other runs' validation curves beside it (e.g. the shorter schedule it is meant to beat) and sets them side by
 side at the same epoch and at their ends; with ``--epochs``, also at the same point of their own schedules (the same
 fraction done, so the same learning rate under cosine), where a short run is fairly compared with a long one.
+``--shift K`` sets each ``--against`` run's epoch K + k beside this run's epoch k: a branch that started where those
+runs stood after their epoch K, e.g. a learning-rate decay branched off a long run, read against an 80-epoch cosine's
+second half (``--shift 40``), which falls from about the same learning rate to 0 over the same 40 epochs.
 """
 
 from __future__ import annotations
@@ -157,6 +160,14 @@ def compare(hist: list[dict[str, Any]], ref: list[dict[str, Any]], total_epochs:
     return out
 
 
+def shifted(ref: list[dict[str, Any]], k: int, where: str) -> list[dict[str, Any]]:
+    """A reference run's epochs after ``k``, renumbered from 1 (its epoch k + 1 becomes epoch 1)."""
+    out = [{**h, "epoch": int(h["epoch"]) - k} for h in ref if int(h["epoch"]) > k]
+    if not out:
+        raise CurveError(f"{where}: it ran {int(ref[-1]['epoch']) if ref else 0} epochs, none after --shift {k}")
+    return out
+
+
 def _against(spec: str) -> tuple[str, str]:
     """``RUN[=LABEL]`` -> (run, label); the label defaults to the run's path."""
     run, _, label = spec.partition("=")
@@ -281,13 +292,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--title", default="", help="plot title (default: the run's path)")
     ap.add_argument("--against", action="append", default=[], metavar="RUN[=LABEL]",
                     help="another run to draw and compare with (repeatable), read as RUN is")
+    ap.add_argument("--shift", type=int, default=0, metavar="K",
+                    help="set each --against run's epoch K + k beside this run's epoch k (a branch off it at K)")
     args = ap.parse_args(argv)
-    if args.epochs < 0 or args.window < 1:
-        print("plot_curve: --epochs must be >= 0 and --window >= 1", file=sys.stderr)
+    if args.epochs < 0 or args.window < 1 or args.shift < 0:
+        print("plot_curve: --epochs and --shift must be >= 0 and --window >= 1", file=sys.stderr)
         return 2
     try:
         hist, source = read_history(args.run)
-        refs = [(label, read_history(run)[0], schedule_length(run)) for run, label in map(_against, args.against)]
+        refs = []
+        for run, label in map(_against, args.against):
+            ref, n = read_history(run)[0], schedule_length(run)
+            if args.shift:
+                ref, n = shifted(ref, args.shift, run), (n - args.shift if n else None)
+                label = f"{label}, from its epoch {args.shift + 1}"
+            refs.append((label, ref, n))
     except CurveError as e:
         print(f"plot_curve: {e}", file=sys.stderr)
         return 2

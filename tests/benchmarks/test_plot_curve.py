@@ -144,3 +144,19 @@ def test_an_input_without_a_history_is_one_line_and_exit_2(tmp_path: Path, capsy
     err = capsys.readouterr().err.strip()
     assert fragment in err and "\n" not in err, err
     assert not (tmp_path / "c.png").exists()
+
+
+def test_shift_sets_a_branch_beside_the_other_runs_epochs_after_the_branch_point(tmp_path: Path, capsys) -> None:
+    _resume_state(tmp_path / "branch" / "work", _history(5))  # best .56 at 5
+    ref = tmp_path / "a.safetensors"
+    ref.write_bytes(b"w")
+    (tmp_path / "a.safetensors.artifact.json").write_text(json.dumps({"metrics": {"history": _history(20)}}))
+    out = tmp_path / "curve"
+    assert pc.main([str(tmp_path / "branch"), "--against", f"{ref}=w48", "--shift", "10", "--out", str(out)]) == 0
+    md = (tmp_path / "curve.md").read_text()
+    # the branch's epoch 5 beside the reference's epoch 15: .30 + .02 * 14 = .58, also its best over 11-15;
+    # its best after the shift .62 (epoch 17, shown as 7), 10 epochs after the shift; .56 - .58 = -2 pt
+    rows = [line for line in md.splitlines() if line.startswith("| w48, from its epoch 11 |")]
+    assert rows == ["| w48, from its epoch 11 | 0.5800 | 0.5800 | 0.6200 (7) | 10 | -2.00 pt |"]
+    assert pc.main([str(tmp_path / "branch"), "--against", str(ref), "--shift", "20", "--out", str(out)]) == 2
+    assert "none after --shift 20" in capsys.readouterr().err
