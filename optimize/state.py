@@ -17,7 +17,7 @@ folder that has none of its own, so a clean clone continues where the last sessi
 with that epoch and its validation accuracy), e.g. to branch a new schedule off an unfinished run through a recipe's
 ``model.pretrained`` (a learning-rate decay from the middle of a long one):
 
-    python -m optimize.state weights models/reference/resume/vgg48_crop300 models/reference/fer_vgg_w48.crop300.e150.safetensors
+    python -m optimize.state weights models/reference/resume/vgg48_crop300 models/reference/fer_vgg_w48.crop300.e137.fer2013.safetensors
 
 A restored state is trusted no more than any resume state: the trainer checks its files, epoch and fingerprint
 (config, data, teachers) before it continues, and a state of another config is one line naming it and the fix.
@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from ferry.io import atomic_path, sha256_file as _sha
-from optimize.trainer import ResumeError, read_resume_meta, record_state
+from optimize.trainer import ResumeError, read_resume_meta, read_resume_tensors, record_state
 
 log = logging.getLogger(__name__)
 
@@ -230,9 +230,6 @@ def weights(state: Path, out: Path) -> Path:
     with one work folder holding a resume state) to ``out``: a ferry checkpoint with the card of the folder's best
     checkpoint, its ``epoch`` and ``val_acc`` those of the last epoch, and ``weights_of`` naming the resume state;
     plus an Artifact record beside it (unfinished, role: the last epoch's weights). Returns ``out``."""
-    import torch
-    from safetensors import safe_open
-
     from models import checkpoint
     from models.artifact import Artifact
 
@@ -250,12 +247,7 @@ def weights(state: Path, out: Path) -> Path:
     if out.suffix != ".safetensors":
         raise StateError(f"{out}: the checkpoint to write must be a .safetensors file")
     meta = read_resume_meta(work / RESUME)
-    tensors: dict[str, torch.Tensor] = {}
-    for name in [RESUME, *meta["parts"]]:
-        if not (work / name).is_file():
-            raise StateError(f"{work / RESUME}: its part {name} is missing; restore the whole state first")
-        with safe_open(str(work / name), framework="pt") as f:
-            tensors.update({k[6:]: f.get_tensor(k) for k in f.keys() if k.startswith("model.")})
+    tensors = {k[6:]: v for k, v in read_resume_tensors(work / RESUME, meta).items() if k.startswith("model.")}
     model, card = checkpoint.load_model(best)
     try:
         model.load_state_dict(tensors, strict=True)

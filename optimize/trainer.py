@@ -407,8 +407,8 @@ def record_state(work: Path, name: str, stage: str, **about: Any) -> list[Path]:
                             metrics={**progress, "role": role}).save() for f, role in roles]
 
 
-def load_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer,
-                meta: dict[str, Any] | None = None) -> tuple[TrainState, dict[str, Any]]:
+def read_resume_tensors(path: Path, meta: dict[str, Any] | None = None) -> dict[str, torch.Tensor]:
+    """Every tensor of a resume state: ``path`` and each part its metadata names (``model.*``, ``opt.*``, RNG)."""
     path = Path(path)
     meta = meta if meta is not None else read_resume_meta(path)
     with _safetensors_file(path, path) as f:
@@ -421,6 +421,14 @@ def load_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer,
                               f"{path.name} to start afresh")
         with _safetensors_file(part, path) as f:
             tensors.update({k: f.get_tensor(k) for k in f.keys()})
+    return tensors
+
+
+def load_resume(path: Path, model: nn.Module, opt: torch.optim.Optimizer,
+                meta: dict[str, Any] | None = None) -> tuple[TrainState, dict[str, Any]]:
+    path = Path(path)
+    meta = meta if meta is not None else read_resume_meta(path)
+    tensors = read_resume_tensors(path, meta)
     try:
         model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         _unflatten_optimizer(opt, {k: v for k, v in tensors.items() if k.startswith("opt.")}, meta["optimizer"])
