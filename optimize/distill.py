@@ -149,7 +149,7 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
     state = trainer.fit(model, data.train_x, data.train_y, data.val_x, data.val_y, pre, cfg.loop, cfg.aug,
                         out_dir / "work", loss_fn=loss_fn, params_fn=params_fn, on_best=on_best,
                         fingerprint=fingerprint, desc=f"distill[{cfg.mode}]",
-                        max_epochs_this_run=max_epochs_this_run)
+                        max_epochs_this_run=max_epochs_this_run, stage="student")
     if trainer._rank() != 0:
         return None  # type: ignore[return-value]
     best, _ = checkpoint.load_model(best_tmp)

@@ -189,7 +189,7 @@ def _recover(model: nn.Module, data: Prepared, pre: Preprocess, cfg: PruneConfig
     if kd is not None:
         kw = {"params_fn": kd.params, "loss_fn": kd.loss_fn(cfg.kd_T, cfg.kd_alpha)}
     state = trainer.fit(model, data.train_x, data.train_y, data.val_x, data.val_y, pre, loop, cfg.aug, work_dir,
-                        on_best=on_best, fingerprint=fingerprint, desc=desc, **kw)
+                        on_best=on_best, fingerprint=fingerprint, desc=desc, stage="pruned", **kw)
     if best:
         model.load_state_dict(best)
     return state

@@ -118,11 +118,27 @@ def _snapshot(work: Path, dst: Path, tries: int, wait_s: float) -> list[Path]:
                      "than its resume state); keep it between two epochs, or stop the run first")
 
 
-def _stage_of(rel: Path) -> str:
+def _stage_of(folder: str, meta: dict[str, Any] | None, *, prune_steps: bool = False) -> str:
+    """The stage a training state trains: what its resume state says (``trainer.fit``'s ``stage``); for a state
+    from before it said so, the stage ``folder`` is named for (a pipeline run's ``student/``, ``pruned/``), else
+    pruned when it holds finished prune steps (``prune_steps``) or its fingerprint is a prune step's (``step``,
+    ``src``), else a teacher when its fingerprint's config is a teacher recipe's (a ``model`` table and no
+    ``teacher``: a teacher run keeps its ``work/`` at the run's top, as a distillation does), else a student."""
     from models.artifact import STAGES
 
-    top = rel.parts[0] if rel.parts else ""
-    return top if top in STAGES else "student"
+    extra = (meta or {}).get("extra")
+    extra = extra if isinstance(extra, dict) else {}
+    if extra.get("stage") in STAGES:
+        return str(extra["stage"])
+    if folder in STAGES:
+        return folder
+    fp = extra.get("fingerprint")
+    if prune_steps or (isinstance(fp, dict) and "step" in fp and "src" in fp):
+        return "pruned"
+    cfg = fp.get("config") if isinstance(fp, dict) else None
+    if isinstance(cfg, dict) and isinstance(cfg.get("model"), dict) and "teacher" not in cfg:
+        return "teacher"
+    return "student"
 
 
 def keep(run: Path, dest: Path | None = None, *, stage: str | None = None, name: str | None = None,
@@ -147,9 +163,10 @@ def keep(run: Path, dest: Path | None = None, *, stage: str | None = None, name:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        st = _stage_of(rel) if stage is None else stage
-        if (tmp / RESUME).is_file():
-            cfg = read_resume_meta(tmp / RESUME)["extra"].get("fingerprint", {}).get("config", {})
+        meta = read_resume_meta(tmp / RESUME) if (tmp / RESUME).is_file() else None
+        st = stage or _stage_of(rel.parts[0] if rel.parts else "", meta, prune_steps=bool(_finished_steps(tmp)))
+        if meta is not None:
+            cfg = meta["extra"].get("fingerprint", {}).get("config", {})
             nm = name or (cfg.get("name") if isinstance(cfg, dict) else None) or f"{run.name}.{st}"
             records = record_state(tmp, nm, st, **about)
         else:
@@ -263,8 +280,8 @@ def weights(state: Path, out: Path) -> Path:
     checkpoint.save_model(out, model, card)
     fp = meta["extra"].get("fingerprint", {})
     cfg = fp.get("config", {}) if isinstance(fp.get("config"), dict) else {}
-    Artifact.create(name=f"{cfg.get('name') or work.parent.name}.e{st['epoch']:04d}", stage="teacher", path=out,
-                    config=cfg, preprocessing=card["preprocessing"], labels=card.get("labels"),
+    Artifact.create(name=f"{cfg.get('name') or work.parent.name}.e{st['epoch']:04d}",
+                    stage=_stage_of(work.parent.name, meta), path=out, config=cfg, preprocessing=card["preprocessing"], labels=card.get("labels"),
                     metrics={"unfinished": True, "role": f"the weights of epoch {st['epoch']} (the last of the "
                              "state), not its best", "epoch": st["epoch"], "val_acc": last.get("val_acc"),
                              "history": st["history"], "data_hash": fp.get("data"),

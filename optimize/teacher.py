@@ -113,7 +113,7 @@ def train_teacher(cfg: TeacherConfig, out_dir: Path, src: Artifact | None = None
 
     state = trainer.fit(model, data.train_x, data.train_y, data.val_x, data.val_y, pre, cfg.loop, cfg.aug,
                         out_dir / "work", on_best=on_best, fingerprint=fingerprint, desc="teacher",
-                        max_epochs_this_run=max_epochs_this_run)
+                        max_epochs_this_run=max_epochs_this_run, stage="teacher")
     if trainer._rank() != 0:
         return None  # type: ignore[return-value]
     best, _ = checkpoint.load_model(best_tmp)

@@ -457,25 +457,28 @@ def fit(
     fingerprint: dict[str, Any] | None = None,
     desc: str = "train",
     max_epochs_this_run: int | None = None,
+    stage: str | None = None,
 ) -> TrainState:
     """Train ``model`` in place; resumes from ``work_dir/resume.safetensors`` if it exists and matches.
 
     ``fingerprint`` (config, data hash) is stored in the resume file; a resume file with another fingerprint is an
-    error, so a changed recipe never silently continues an old run. ``on_best`` is called (rank 0) whenever the
-    validation accuracy improves; the model is left with the *last* epoch's weights.
+    error, so a changed recipe never silently continues an old run. ``stage`` (the Artifact stage the run trains:
+    teacher, student, pruned) is stored beside it, outside the fingerprint, so a kept state's records say what it
+    is. ``on_best`` is called (rank 0) whenever the validation accuracy improves; the model is left with the *last*
+    epoch's weights.
     """
     init_distributed(resolve_device(cfg.device))
     work_dir = Path(work_dir)
     if _rank() != 0:  # rank 0 holds the folder's lock for every rank (only it writes there)
         return _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, aug_cfg, work_dir,
-                    loss_fn, params_fn, on_best, fingerprint, desc, max_epochs_this_run)
+                    loss_fn, params_fn, on_best, fingerprint, desc, max_epochs_this_run, stage)
     with folder_lock(work_dir, "training"):
         return _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, aug_cfg, work_dir,
-                    loss_fn, params_fn, on_best, fingerprint, desc, max_epochs_this_run)
+                    loss_fn, params_fn, on_best, fingerprint, desc, max_epochs_this_run, stage)
 
 
 def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, aug_cfg, work_dir, loss_fn,
-         params_fn, on_best, fingerprint, desc, max_epochs_this_run) -> TrainState:
+         params_fn, on_best, fingerprint, desc, max_epochs_this_run, stage=None) -> TrainState:
     rank, world = _rank(), _world()
     device = resolve_device(cfg.device)
     if cfg.threads:
@@ -605,7 +608,8 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
                     state.bad_epochs = 0
             if improved and on_best is not None:
                 on_best(model, state)
-            save_resume(resume_path, model, opt, state, {"fingerprint": fingerprint})
+            save_resume(resume_path, model, opt, state,
+                        {"fingerprint": fingerprint, **({"stage": stage} if stage else {})})
             log.info("%s epoch %d/%d: loss %.4f train_acc %.4f val_acc %.4f (best %.4f @ %d) %.0f img/s %.0fs",
                      desc, state.epoch, cfg.epochs, row["train_loss"], row["train_acc"], val_acc, state.best_acc,
                      state.best_epoch, row["img_per_s"], train_time)

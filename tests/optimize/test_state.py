@@ -18,8 +18,10 @@ CARD = {"arch": "fer_vgg", "model_kwargs": {"widths": [4, 8], "depth": 1}, "num_
         "preprocessing": Preprocess().to_dict()}
 
 
-def _fit(work: Path, epochs: int, max_run: int | None = None) -> torch.nn.Module:
-    """A tiny distill-like run: best.safetensors (card with its epoch) and the resume state in ``work``."""
+def _fit(work: Path, epochs: int, max_run: int | None = None, *, config: dict | None = None,
+         stage: str | None = None) -> torch.nn.Module:
+    """A tiny distill-like run: best.safetensors (card with its epoch) and the resume state in ``work``
+    (``config``: the fingerprint's config; ``stage``: what the trainer is told the run trains)."""
     torch.manual_seed(0)
     model = registry.build("fer_vgg", widths=(4, 8), depth=1)
     rng = np.random.default_rng(0)
@@ -27,9 +29,9 @@ def _fit(work: Path, epochs: int, max_run: int | None = None) -> torch.nn.Module
     x = rng.integers(0, 256, (96, 48, 48), dtype=np.uint8)
     x[:, :8, :8] = (y * 36)[:, None, None]
     cfg = trainer.LoopConfig(epochs=epochs, batch_size=32, lr=3e-3, threads=1, seed=0, patience=100)
-    fp = {"config": {"name": "tiny.student", "loop": {"epochs": epochs}}, "data": "abc"}
+    fp = {"config": config or {"name": "tiny.student", "loop": {"epochs": epochs}}, "data": "abc"}
     trainer.fit(model, x, y, x[:32], y[:32], Preprocess(), cfg, augment.AugConfig(), work, fingerprint=fp,
-                max_epochs_this_run=max_run, on_best=lambda m, st: checkpoint.save_model(
+                max_epochs_this_run=max_run, stage=stage, on_best=lambda m, st: checkpoint.save_model(
                     work / "best.safetensors", m, {**CARD, "epoch": st.epoch}))
     return model
 
@@ -161,3 +163,28 @@ def test_weights_refuses_a_folder_without_one_state_a_card_or_a_safetensors_name
     (work / "best.safetensors").unlink()
     with pytest.raises(state.StateError, match="no best.safetensors"):
         state.weights(work, tmp_path / "w.safetensors")
+
+
+def test_kept_states_and_written_weights_name_the_stage_the_run_trains(tmp_path: Path) -> None:
+    """A teacher run keeps its work/ at the run's top, as a distillation does: the stage comes from the resume state
+    (trainer.fit's ``stage``), else, for a state from before it said so, from its fingerprint's config."""
+    teacher_cfg = {"name": "tiny.teacher", "model": {"arch": "fer_vgg"}, "loop": {"epochs": 2}}
+    distill_cfg = {"name": "tiny.kd", "student": {"arch": "fer_vgg"}, "teacher": "t.safetensors", "loop": {}}
+    runs = {"told": ({"config": teacher_cfg, "stage": "teacher"}, "teacher"),
+            "legacy_teacher": ({"config": teacher_cfg}, "teacher"),  # a state written before fit took a stage
+            "legacy_distill": ({"config": distill_cfg}, "student"),
+            "told_pruned": ({"config": distill_cfg, "stage": "pruned"}, "pruned")}  # what it is told wins
+    for run, (kw, want) in runs.items():
+        _fit(tmp_path / run / "work", 2, max_run=1, **kw)
+        meta = trainer.read_resume_meta(tmp_path / run / "work" / "resume.safetensors")
+        assert meta["extra"].get("stage") == kw.get("stage")
+        for rec in state.keep(tmp_path / run, tmp_path / "kept" / run):
+            if rec.name.endswith(".artifact.json"):
+                assert Artifact.load(rec).stage == want, (run, rec.name)
+        out = state.weights(tmp_path / run, tmp_path / f"{run}.e1.safetensors")
+        assert Artifact.load(out).stage == want, run
+    # a pipeline run's folder names the stage; finished prune steps make a prune stage
+    assert state._stage_of("pruned", None) == "pruned"
+    assert state._stage_of("work", None, prune_steps=True) == "pruned"
+    assert state._stage_of("work", {"extra": {"fingerprint": {"config": {}, "step": 1, "src": "ab"}}}) == "pruned"
+    assert state._stage_of("work", None) == "student"
