@@ -164,6 +164,9 @@ def _make_pruner(model: nn.Module, cfg: PruneConfig, example: torch.Tensor, num_
 def _taylor_gradients(model: nn.Module, data: Prepared, pre: Preprocess, cfg: PruneConfig) -> None:
     """Accumulate cross-entropy gradients over ``taylor_batches`` labelled training batches (no augmentation)."""
     model.eval()  # BN statistics stay fixed; gradients still flow
+    # the pruned net may now hold a strided 1x1 conv too narrow for oneDNN's channels-last backward (the last
+    # recovery trained it channels-last): the format training would pick for it now
+    model.to(memory_format=trainer.train_memory_format(model, torch.device("cpu")))
     model.zero_grad(set_to_none=True)
     gen = torch.Generator().manual_seed(cfg.loop.seed)
     n = len(data.train_y)

@@ -194,13 +194,40 @@ def _leave_group() -> None:
         dist.destroy_process_group()
 
 
-def to_input(pixels: torch.Tensor, pre: Preprocess) -> torch.Tensor:
-    """Float pixels (N, 1, h, w) in [0, 255] -> model input per the contract (same formula as Preprocess.normalize)."""
+def to_input(pixels: torch.Tensor, pre: Preprocess,
+             memory_format: torch.memory_format = torch.channels_last) -> torch.Tensor:
+    """Float pixels (N, 1, h, w) in [0, 255] -> model input per the contract (same formula as Preprocess.normalize),
+    in ``memory_format`` (training's: ``train_memory_format``)."""
     x = pixels * pre.scale
     if pre.channels == 3:
         x = x.expand(-1, 3, -1, -1)
     mean, std = (torch.from_numpy(v).to(x.device) for v in pre.channel_stats)
-    return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
+    return ((x - mean) / std).contiguous(memory_format=memory_format)
+
+
+NHWC_MIN_STRIDED_1X1_IN = 16  # oneDNN's ic block on AVX-512 (8 on AVX2): a strided 1x1 conv below it is unsafe
+
+
+def nhwc_unsafe_convs(model: nn.Module) -> list[str]:
+    """The convolutions whose channels-last (nhwc) backward oneDNN gets wrong on x86 CPUs: a strided 1x1 convolution
+    with fewer input channels (per group) than the kernel's input-channel block (8 on AVX2, 16 on AVX-512) writes
+    past its workspace, giving wrong weight gradients, a hang or a segfault (uxlfoundation/oneDNN#6035). Under torch
+    2.14.1 it segfaults: a ``fer_resnet`` shortcut (1x1, stride 2) from a 4- or 8-channel stage at 48 px on the AVX2
+    and the AVX-512 EPYC; ``Conv2d(c, 16, 1, 2)`` at 48 px for c = 3…15 on the AVX-512 EPYC (2026-12-24); contiguous
+    and with oneDNN off it runs. ferry's own nets have ≥ 32 channels there; narrow ones come from tests, pruning or
+    a user's widths."""
+    return [name for name, m in model.named_modules()
+            if isinstance(m, nn.Conv2d) and tuple(m.kernel_size) == (1, 1) and max(m.stride) > 1
+            and m.in_channels // m.groups < NHWC_MIN_STRIDED_1X1_IN]
+
+
+def train_memory_format(model: nn.Module, device: torch.device) -> torch.memory_format:
+    """channels_last (faster convolutions: NCHW trains the w48 at 0.84× its speed on CPU, BENCHMARKS "Training
+    throughput"), except on a CPU for a model with an ``nhwc_unsafe_convs`` convolution, which trains in the
+    contiguous format (the same training up to float rounding, without the oneDNN bug)."""
+    if device.type == "cpu" and nhwc_unsafe_convs(model):
+        return torch.contiguous_format
+    return torch.channels_last
 
 
 @torch.no_grad()
@@ -489,7 +516,13 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     torch.manual_seed(cfg.seed)
     torch.set_flush_denormal(True)  # denormals in late-training gradients cost 10x on x86
 
-    model = model.to(device=device, memory_format=torch.channels_last)
+    fmt = train_memory_format(model, device)
+    model = model.to(device=device, memory_format=fmt)
+    if fmt != torch.channels_last and rank == 0:
+        log.warning("%s: training in the contiguous memory format, not channels_last: %s is a strided 1x1 "
+                    "convolution with < %d input channels, whose channels-last backward oneDNN gets wrong on CPUs "
+                    "(uxlfoundation/oneDNN#6035: wrong gradients or a segfault)", desc,
+                    ", ".join(nhwc_unsafe_convs(model)[:3]), NHWC_MIN_STRIDED_1X1_IN)
     if device.type != "cpu":
         log.info("%s: training on %s (%s)", desc, device, torch.cuda.get_device_name(device))
     elif cfg.bf16 and rank == 0 and not bf16_pays():
@@ -565,7 +598,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
             for g in opt.param_groups:
                 g["lr"] = lr
             di = idx.to(device, non_blocking=True) if on_gpu else idx
-            x = to_input(augment.apply(images_d[di], params_d[di]), pre).to(device, non_blocking=True)
+            x = to_input(augment.apply(images_d[di], params_d[di]), pre, fmt).to(device, non_blocking=True)
             y = labels_t[idx].to(device, non_blocking=True)
             lam, perm = 1.0, None
             if mix_gen is not None:

@@ -604,3 +604,41 @@ def test_an_unfinished_state_is_recorded_beside_its_files(tmp_path: Path) -> Non
         assert art.name == "tiny.run" and art.stage == "student" and art.config == {"loop": {k: v for k, v in base.items() if k != "threads"}}  # execution keys dropped
         assert m["unfinished"] is True and m["recipe"] == "r.toml" and m["epochs_run"] == 1 and len(m["history"]) == 1
         assert m["data_hash"] == "abc" and m["hardware"]["cpu"]
+
+
+def test_a_narrow_strided_1x1_conv_trains_contiguous_on_the_cpu_and_does_not_crash(tmp_path: Path) -> None:
+    """oneDNN's channels-last backward of a strided 1x1 conv with fewer input channels than its ic block writes past
+    its workspace (uxlfoundation/oneDNN#6035; torch 2.14.1 segfaults on a fer_resnet with an 8-channel stage, as
+    this test's subprocess did before the guard): such a net trains contiguous on the CPU, any other channels-last."""
+    narrow = registry.build("fer_resnet", widths=(8, 16), depth=1)
+    assert trainer.nhwc_unsafe_convs(narrow) == ["blocks.1.short.0"]  # the stride-2 shortcut from 8 channels
+    cpu = torch.device("cpu")
+    assert trainer.train_memory_format(narrow, cpu) == torch.contiguous_format
+    assert trainer.train_memory_format(narrow, torch.device("cuda")) == torch.channels_last  # a CPU (oneDNN) bug
+    for safe in (registry.build("fer_resnet", widths=(16, 32), depth=1),
+                 registry.build("fer_vgg", widths=(4, 8), depth=1)):  # no strided 1x1 conv below 16 channels
+        assert trainer.nhwc_unsafe_convs(safe) == [] and trainer.train_memory_format(safe, cpu) == torch.channels_last
+
+    # a real fit of the narrow net: in a subprocess, since without the guard it is a segfault, not an exception
+    code = textwrap.dedent(f"""
+        import logging, sys, numpy as np, torch
+        sys.path.insert(0, {str(REPO)!r})
+        logging.basicConfig(level=logging.WARNING)
+        from ferry_robot.preprocess import Preprocess
+        from models import registry
+        from optimize import augment, trainer
+        torch.manual_seed(0)
+        model = registry.build("fer_resnet", widths=(8, 16), depth=1)
+        rng = np.random.default_rng(0)
+        y = rng.integers(0, 7, 64)
+        x = rng.integers(0, 256, (64, 48, 48), dtype=np.uint8)
+        cfg = trainer.LoopConfig(epochs=1, batch_size=16, lr=3e-3, threads=1, seed=0, patience=100)
+        st = trainer.fit(model, x, y, x[:16], y[:16], Preprocess(), cfg, augment.AugConfig(), {str(tmp_path)!r},
+                         fingerprint={{"t": 1}})
+        assert st.epoch == 1 and np.isfinite(st.history[0]["train_loss"])
+        assert model.blocks[1].short[0].weight.is_contiguous()  # trained (and left) in the contiguous format
+        print("trained", st.history[0]["train_loss"])
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, f"rc {r.returncode}: {r.stdout[-1500:]}{r.stderr[-1500:]}"
+    assert "trained" in r.stdout and "training in the contiguous memory format" in r.stderr
