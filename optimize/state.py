@@ -281,7 +281,8 @@ def weights(state: Path, out: Path) -> Path:
     fp = meta["extra"].get("fingerprint", {})
     cfg = fp.get("config", {}) if isinstance(fp.get("config"), dict) else {}
     Artifact.create(name=f"{cfg.get('name') or work.parent.name}.e{st['epoch']:04d}",
-                    stage=_stage_of(work.parent.name, meta), path=out, config=cfg, preprocessing=card["preprocessing"], labels=card.get("labels"),
+                    stage=_stage_of(work.parent.name, meta), path=out, config=cfg,
+                    preprocessing=card["preprocessing"], labels=card.get("labels"),
                     metrics={"unfinished": True, "role": f"the weights of epoch {st['epoch']} (the last of the "
                              "state), not its best", "epoch": st["epoch"], "val_acc": last.get("val_acc"),
                              "history": st["history"], "data_hash": fp.get("data"),

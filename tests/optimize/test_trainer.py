@@ -636,7 +636,8 @@ def test_a_narrow_strided_1x1_conv_trains_contiguous_on_the_cpu_and_does_not_cra
         st = trainer.fit(model, x, y, x[:16], y[:16], Preprocess(), cfg, augment.AugConfig(), {str(tmp_path)!r},
                          fingerprint={{"t": 1}})
         assert st.epoch == 1 and np.isfinite(st.history[0]["train_loss"])
-        assert model.blocks[1].short[0].weight.is_contiguous()  # trained (and left) in the contiguous format
+        w = model.blocks[0].conv2.weight  # 8x8x3x3: its NCHW and NHWC layouts differ (a 1x1 or 1-channel one's do not)
+        assert w.is_contiguous() and not w.is_contiguous(memory_format=torch.channels_last)  # trained (and left) NCHW
         print("trained", st.history[0]["train_loss"])
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
