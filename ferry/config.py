@@ -108,9 +108,62 @@ def _coerce(t: Any, v: Any, where: str) -> Any:
     return v
 
 
+EXTENDS = "extends"  # a file's top-level key naming the file (relative to it) whose keys it starts from
+
+
 def read_toml(path: str | Path) -> dict[str, Any]:
-    """The TOML file as a dict; a missing, unreadable or invalid file is a one-line ConfigError naming it."""
-    path = Path(path)
+    """The TOML file as a dict; a missing, unreadable or invalid file is a one-line ConfigError naming it.
+
+    A file whose top level says ``extends = "other.toml"`` (a path relative to the file) is that file's dict with
+    its own keys laid over it, table by table: a key it gives replaces the base's, a table it gives is merged key by
+    key, a key it does not give keeps the base's value. A variant recipe is then only what it changes (a name and a
+    schedule length), and the resolved dict — what configs, fingerprints and records are built from — is the one
+    the whole file would give. Bases may extend others; a cycle is an error naming the chain."""
+    return _read_toml(Path(path), ())
+
+
+def _read_toml(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    d = _read_one_toml(path)
+    if EXTENDS not in d:
+        return d
+    base_name = d.pop(EXTENDS)
+    if not isinstance(base_name, str) or not base_name:
+        raise ConfigError(f"{path}: {EXTENDS} must be a file name (a string, relative to {path.parent}), "
+                          f"got {base_name!r}")
+    here = path.resolve()
+    base = (path.parent / base_name)
+    if base.resolve() in (*chain, here):
+        names = " -> ".join(str(p) for p in (*chain, here, base.resolve()))
+        raise ConfigError(f"{path}: {EXTENDS} = {base_name!r} makes a cycle ({names}); a base must not extend "
+                          "its variants")
+    try:
+        merged = _read_toml(base, (*chain, here))
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {EXTENDS} = {base_name!r}: {e}") from None
+    return _laid_over(merged, d)
+
+
+# Keys that own others in any table (a config class's ``RESET_WITH``, e.g. the model table's): a variant that changes
+# the owner and does not give its dependents drops the base's, so the class's defaults for the new owner apply — a
+# ResNet base's widths and depth are not the arguments of a variant's MobileNet.
+RESET_WITH: dict[str, tuple[str, ...]] = {"arch": ("model_kwargs",)}
+
+
+def _laid_over(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``top``'s keys over ``base``'s: tables (inline ones too) merge key by key, anything else (lists included) is
+    replaced; a changed owner key (:data:`RESET_WITH`) drops the base's dependents that ``top`` does not give."""
+    out = dict(base)
+    for owner, dependents in RESET_WITH.items():
+        if owner in top and owner in base and top[owner] != base[owner]:
+            for dep in dependents:
+                if dep not in top:
+                    out.pop(dep, None)
+    for k, v in top.items():
+        out[k] = _laid_over(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_one_toml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:

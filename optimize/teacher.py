@@ -44,7 +44,7 @@ class ModelConfig:
     pretrained: str = ""  # package weight "efficientnet-lite0".."-lite2", or a local .safetensors/.pth state_dict
 
     # a recipe that changes arch without giving model_kwargs gets {} (the new arch's own), not the old arch's kwargs
-    RESET_WITH: ClassVar[dict[str, tuple[str, ...]]] = {"arch": ("model_kwargs",)}
+    RESET_WITH: ClassVar[dict[str, tuple[str, ...]]] = cfgio.RESET_WITH  # a file's `extends` follows it too
 
     def __post_init__(self) -> None:
         registry.spec(self.arch)  # raises KeyError listing the registered names

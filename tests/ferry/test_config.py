@@ -88,6 +88,60 @@ def _write(path: Path, content: str | bytes) -> Path:
     return path
 
 
+# ------------------------------------------------------------------------ a variant file: extends
+def test_extends_lays_the_variant_over_its_base(tmp_path: Path) -> None:
+    (tmp_path / "sub").mkdir()
+    _write(tmp_path / "base.toml", 'name = "base"\n[loop]\nepochs = 300\nlr = 2e-3\n[aug]\ncrop = 0.9\nflip = true\n')
+    _write(tmp_path / "sub" / "mid.toml", 'extends = "../base.toml"\nname = "mid"\n[loop]\nepochs = 80\n')
+    _write(tmp_path / "sub" / "top.toml", 'extends = "mid.toml"\n[aug]\nflip = false\n')
+    assert cfgio.read_toml(tmp_path / "sub" / "mid.toml") == {
+        "name": "mid", "loop": {"epochs": 80, "lr": 2e-3}, "aug": {"crop": 0.9, "flip": True}}
+    # a chain: each path is relative to the file that names it; a table is merged key by key
+    assert cfgio.read_toml(tmp_path / "sub" / "top.toml") == {
+        "name": "mid", "loop": {"epochs": 80, "lr": 2e-3}, "aug": {"crop": 0.9, "flip": False}}
+    cfg = cfgio.config_from_args(TeacherConfig, str(tmp_path / "sub" / "mid.toml"), ["loop.lr=1e-3"])
+    assert (cfg.name, cfg.loop.epochs, cfg.loop.lr, cfg.aug.crop) == ("mid", 80, 1e-3, 0.9)  # --set goes on top
+
+
+def test_extends_a_changed_arch_drops_the_bases_model_kwargs(tmp_path: Path) -> None:
+    _write(tmp_path / "base.toml", '[model]\narch = "fer_resnet"\nmodel_kwargs = { widths = [8, 16], depth = 1 }\n')
+    _write(tmp_path / "same.toml", 'extends = "base.toml"\n[model]\nmodel_kwargs = { widths = [16, 32] }\n')
+    _write(tmp_path / "other.toml", 'extends = "base.toml"\n[model]\narch = "fer_vgg"\n')
+    # an inline table merges like a table; a list in it is replaced whole
+    assert cfgio.read_toml(tmp_path / "same.toml")["model"]["model_kwargs"] == {"widths": [16, 32], "depth": 1}
+    assert cfgio.load_toml(TeacherConfig, tmp_path / "other.toml").model == TeacherConfig().model  # fer_vgg's own
+
+
+@pytest.mark.parametrize("files, fragment", [
+    ({"a.toml": 'extends = "b.toml"\n', "b.toml": 'extends = "a.toml"\n'}, r"makes a cycle \(.*a\.toml -> .*b\.toml "
+                                                                             r"-> .*a\.toml\)"),
+    ({"a.toml": 'extends = "a.toml"\n'}, "makes a cycle"),
+    ({"a.toml": 'extends = "gone.toml"\n'}, r"a\.toml: extends = 'gone\.toml': .*gone\.toml: no such file"),
+    ({"a.toml": 'extends = 3\n'}, r"a\.toml: extends must be a file name .* got 3"),
+    ({"a.toml": 'extends = "b.toml"\n', "b.toml": "[loop\n"}, r"a\.toml: extends = 'b\.toml': .*b\.toml: invalid TOML"),
+], ids=["cycle", "self", "missing-base", "not-a-name", "bad-base"])
+def test_extends_errors_name_the_file_and_the_base(tmp_path: Path, files: dict, fragment: str) -> None:
+    for name, text in files.items():
+        _write(tmp_path / name, text)
+    with pytest.raises(cfgio.ConfigError, match=fragment) as e:
+        cfgio.read_toml(tmp_path / "a.toml")
+    assert "\n" not in str(e.value)
+
+
+def test_shipped_variant_recipes_resolve_to_their_whole_file() -> None:
+    """The recipes written as variants resolve to the dict their whole file gave before (resume fingerprints and
+    records are built from it: a running or kept run continues under the variant)."""
+    root = Path(__file__).resolve().parents[2] / "recipes"
+    variants = {f.name: cfgio.read_toml(f) for f in sorted(root.glob("*.toml")) if "extends" in f.read_text()}
+    assert {"teacher_resnet32_crop80.toml", "teacher_vgg48_crop300_decay137.toml",
+            "fer2013_ens_context60_fast90_kd.toml"} <= set(variants)
+    crop80, crop300 = variants["teacher_resnet32_crop80.toml"], cfgio.read_toml(root / "teacher_resnet32_crop300.toml")
+    assert crop80 == {**crop300, "name": "fer_resnet_w32.crop80.fer2013", "loop": {**crop300["loop"], "epochs": 80}}
+    fast90 = variants["fer2013_ens_context60_fast90_kd.toml"]
+    assert (fast90["prune"]["ratio"], fast90["prune"]["steps"], fast90["distill"]["loop"]["epochs"]) == (0.125, 1, 25)
+    assert fast90["distill"]["aug"]["framing"] == "models/reference/yunet320.framing.json"  # the base's, kept
+
+
 # ------------------------------------------------------------------------ the recipe's stage tables
 @pytest.mark.parametrize("toml, fragment", [
     ('[prune]\nratio = "half"\n', r"prune\.ratio: expected a number"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -188,3 +189,29 @@ def test_kept_states_and_written_weights_name_the_stage_the_run_trains(tmp_path:
     assert state._stage_of("work", None, prune_steps=True) == "pruned"
     assert state._stage_of("work", {"extra": {"fingerprint": {"config": {}, "step": 1, "src": "ab"}}}) == "pruned"
     assert state._stage_of("work", None) == "student"
+
+
+def test_every_committed_teacher_state_resumes_under_the_recipe_it_names() -> None:
+    """A kept teacher state (models/reference/resume) is continued next session by the recipe its records name;
+    the trainer refuses a resume whose fingerprint differs, so that recipe (through its ``extends`` chain, if a
+    variant) must still give the state's config, else the committed hours cannot be continued."""
+    from dataclasses import asdict
+
+    from ferry import config as cfgio
+    from optimize.teacher import TeacherConfig
+
+    repo = Path(__file__).resolve().parents[2]
+    records = [Artifact.load(r, verify=False) for r in
+               sorted((repo / state.STATE_ROOT).glob("*/work/resume.safetensors.artifact.json"))]
+    for rec in records:
+        assert rec.metrics.get("recipe"), f"{rec.path}: the kept state names no recipe (keep it with --recipe)"
+    # a teacher recipe by its name, as the shipped recipes are checked (the vgg48 state predates `stage` records)
+    teachers = [rec for rec in records if Path(rec.metrics["recipe"]).name.startswith("teacher")]
+    if not teachers:
+        pytest.skip("no kept teacher state is committed")
+    for rec in teachers:
+        recipe, rec_path = rec.metrics["recipe"], rec.path
+        cfg = cfgio.load_toml(TeacherConfig, repo / recipe)
+        semantic = trainer._semantic(json.loads(json.dumps({"config": asdict(cfg)})))  # as fit compares it
+        assert semantic["config"] == rec.config, \
+            f"{recipe} no longer gives the config of the state kept in {rec_path.parent.parent}"
