@@ -128,18 +128,27 @@ def test_extends_errors_name_the_file_and_the_base(tmp_path: Path, files: dict, 
     assert "\n" not in str(e.value)
 
 
-def test_shipped_variant_recipes_resolve_to_their_whole_file() -> None:
-    """The recipes written as variants resolve to the dict their whole file gave before (resume fingerprints and
-    records are built from it: a running or kept run continues under the variant)."""
+def test_shipped_variant_recipes_are_their_base_with_only_their_own_keys_changed() -> None:
+    """Each variant recipe resolves to its base with exactly the keys it gives changed, nothing else (that the
+    running ResNet's variant still gives its kept state's config is tests/optimize/test_state.py's check)."""
     root = Path(__file__).resolve().parents[2] / "recipes"
-    variants = {f.name: cfgio.read_toml(f) for f in sorted(root.glob("*.toml")) if "extends" in f.read_text()}
-    assert {"teacher_resnet32_crop80.toml", "teacher_vgg48_crop300_decay137.toml",
-            "fer2013_ens_context60_fast90_kd.toml"} <= set(variants)
-    crop80, crop300 = variants["teacher_resnet32_crop80.toml"], cfgio.read_toml(root / "teacher_resnet32_crop300.toml")
-    assert crop80 == {**crop300, "name": "fer_resnet_w32.crop80.fer2013", "loop": {**crop300["loop"], "epochs": 80}}
-    fast90 = variants["fer2013_ens_context60_fast90_kd.toml"]
-    assert (fast90["prune"]["ratio"], fast90["prune"]["steps"], fast90["distill"]["loop"]["epochs"]) == (0.125, 1, 25)
-    assert fast90["distill"]["aug"]["framing"] == "models/reference/yunet320.framing.json"  # the base's, kept
+    got = {n: cfgio.read_toml(root / f"{n}.toml") for n in
+           ("teacher_resnet32_crop80", "teacher_vgg48_crop300_decay137", "fer2013_ens_context60_fast90_kd")}
+    base = cfgio.read_toml(root / "teacher_resnet32_crop300.toml")
+    assert got["teacher_resnet32_crop80"] == {**base, "name": "fer_resnet_w32.crop80.fer2013",
+                                              "loop": {**base["loop"], "epochs": 80}}
+    base = cfgio.read_toml(root / "teacher_vgg48_crop300.toml")
+    assert got["teacher_vgg48_crop300_decay137"] == {
+        **base, "name": "fer_vgg_w48.crop300.decay137.fer2013",
+        "model": {**base["model"], "pretrained": "models/reference/fer_vgg_w48.crop300.e137.fer2013.safetensors"},
+        "loop": {**base["loop"], "epochs": 40, "lr": 1.15e-3, "warmup_epochs": 1.0, "patience": 1000}}
+    base = cfgio.read_toml(root / "fer2013_ens_context60_fast_kd.toml")
+    assert got["fer2013_ens_context60_fast90_kd"] == {
+        **base, "out_dir": "artifacts/fer2013_ens_context60_fast90_kd",
+        "distill": {**base["distill"], "name": "fer_vgg_w48.fer2013.pruned30.ens3kd.context60.pruned12.kd25",
+                    "loop": {**base["distill"]["loop"], "epochs": 25}},
+        "prune": {**base["prune"], "name": "fer_vgg_w48.fer2013.pruned30.ens3kd.context60.pruned12r5",
+                  "ratio": 0.125, "steps": 1}}
 
 
 # ------------------------------------------------------------------------ the recipe's stage tables
