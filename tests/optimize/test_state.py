@@ -205,8 +205,9 @@ def test_every_committed_teacher_state_resumes_under_the_recipe_it_names() -> No
                sorted((repo / state.STATE_ROOT).glob("*/work/resume.safetensors.artifact.json"))]
     for rec in records:
         assert rec.metrics.get("recipe"), f"{rec.path}: the kept state names no recipe (keep it with --recipe)"
-    # a teacher recipe by its name, as the shipped recipes are checked (the vgg48 state predates `stage` records)
-    teachers = [rec for rec in records if Path(rec.metrics["recipe"]).name.startswith("teacher")]
+    # the stage as `keep` reads it (the vgg48 state's records predate `stage` and say student)
+    teachers = [rec for rec in records if state._stage_of(
+        "work", trainer.read_resume_meta(rec.path.parent / state.RESUME)) == "teacher"]
     if not teachers:
         pytest.skip("no kept teacher state is committed")
     for rec in teachers:
