@@ -20,7 +20,6 @@ import itertools
 import json
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import torch
@@ -28,7 +27,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ferry import hostinfo  # noqa: E402
+from ferry import config as cfgio, hostinfo  # noqa: E402
 from ferry.hostinfo import cpu_model_and_flags  # noqa: E402
 from ferry_robot.preprocess import Preprocess  # noqa: E402
 from models import registry  # noqa: E402
@@ -107,7 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     cpu, flags = cpu_model_and_flags()
     isa = hostinfo.isa(flags)
     rows = []
-    aug = augment.AugConfig(**tomllib.loads(args.aug_from.read_text()).get("aug", {})) if args.aug_from else None
+    try:  # the recipe as the stages read it: its extends chain resolved, its [aug] keys typed
+        aug = cfgio.from_dict(augment.AugConfig, cfgio.read_toml(args.aug_from).get("aug", {}),
+                              f"{args.aug_from} [aug]") if args.aug_from else None
+    except cfgio.ConfigError as e:
+        print(f"error: --aug-from: {e}", file=sys.stderr)
+        return 2
     print(f"CPU: {cpu}; ISA: {' '.join(isa)}; torch {torch.__version__}; {args.threads} threads; batch {args.batch}")
     print("| arch | params | MACs/img | precision | mode, layout | img/s | input share | warm-up s |\n"
           "|---|---|---|---|---|---|---|---|")

@@ -180,6 +180,59 @@ def _read_one_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: invalid TOML ({e})") from None
 
 
+def extends_chain(path: str | Path) -> list[Path]:
+    """The files ``path`` resolves through, itself first, then its base, its base's base…; a bad chain is the
+    ConfigError :func:`read_toml` gives."""
+    read_toml(path)  # the checks (missing bases, cycles) are read_toml's
+    chain, here = [], Path(path)
+    while True:
+        chain.append(here)
+        base = _read_one_toml(here).get(EXTENDS)
+        if base is None:
+            return chain
+        here = here.parent / base
+
+
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested dict's leaves by dotted key (``{"loop": {"lr": 1}}`` -> ``{"loop.lr": 1}``); an empty table is a
+    leaf."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def origins(path: str | Path) -> dict[str, tuple[Any, Path]]:
+    """Every key of the resolved file (dotted: ``distill.loop.lr``) with its value and the file of the chain that
+    gives it: the nearest one, the file itself first (what ``git config --show-origin`` is for git)."""
+    chain = extends_chain(path)
+    own = [flatten({k: v for k, v in _read_one_toml(f).items() if k != EXTENDS}) for f in chain]
+    return {k: (v, next((f for f, d in zip(chain, own) if k in d), chain[-1]))
+            for k, v in flatten(read_toml(path)).items()}
+
+
+def show_main(argv: list[str] | None = None) -> int:
+    """``python -m ferry.config FILE``: the file as the stages read it (its ``extends`` chain resolved), a key a
+    line, each marked with the base it comes from when not from FILE itself."""
+    ap = argparse.ArgumentParser(prog="python -m ferry.config", description=show_main.__doc__.splitlines()[0])
+    ap.add_argument("file", help="a TOML config or recipe (e.g. recipes/fer2013_ens_context_long.toml)")
+    args = ap.parse_args(argv)
+    try:
+        got = origins(args.file)
+        chain = extends_chain(args.file)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"# {args.file}" + "".join(f" <- {f}" for f in chain[1:]))
+    width = max((len(k) for k in got), default=0)
+    for k, (v, f) in got.items():
+        print(f"{k.ljust(width)} = {json.dumps(v)}" + ("" if f == chain[0] else f"  # {f}"))
+    return 0
+
+
 def load_toml(cls: type[T], path: str | Path, section: str | None = None) -> T:
     path = Path(path)
     d = read_toml(path)
@@ -283,3 +336,7 @@ def stage_main(config_class: type, function: Callable[..., Any], argv: Sequence[
         line = summary(result)
         print(line if isinstance(line, str) else json.dumps(line))
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(show_main())

@@ -22,7 +22,7 @@ def test_each_layout_gets_a_row_with_its_throughput_input_share_and_warm_up(tmp_
     assert "| eager, contiguous |" in out
 
 
-def test_a_recipes_aug_table_reaches_the_steps(tmp_path, monkeypatch):
+def test_a_recipes_aug_table_reaches_the_steps(tmp_path, monkeypatch, capsys):
     recipe = tmp_path / "r.toml"
     recipe.write_text("[aug]\ncrop = 0.9\nrotation = 3.0\n")
     seen = []
@@ -30,3 +30,12 @@ def test_a_recipes_aug_table_reaches_the_steps(tmp_path, monkeypatch):
                         {"img_per_s": 1.0, "augment_share": 0.1, "compile_s": 1.0})
     assert bt.main(["--arch", "fer_vgg:8-8-8-8", "--precision", "fp32", "--aug-from", str(recipe)]) == 0
     assert len(seen) == 1 and seen[0].crop == 0.9 and seen[0].rotation == 3.0
+    # a variant recipe's [aug] is its base's with its own keys over it, as the stages read it
+    variant = tmp_path / "v.toml"
+    variant.write_text('extends = "r.toml"\n[aug]\nrotation = 7.0\n')
+    assert bt.main(["--arch", "fer_vgg:8-8-8-8", "--precision", "fp32", "--aug-from", str(variant)]) == 0
+    assert seen[1].crop == 0.9 and seen[1].rotation == 7.0
+    # a bad table is the recipe's one-line error, before any timing
+    variant.write_text("[aug]\nrotaton = 7.0\n")
+    assert bt.main(["--arch", "fer_vgg:8-8-8-8", "--precision", "fp32", "--aug-from", str(variant)]) == 2
+    assert "rotaton" in capsys.readouterr().err and len(seen) == 2

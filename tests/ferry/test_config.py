@@ -128,6 +128,27 @@ def test_extends_errors_name_the_file_and_the_base(tmp_path: Path, files: dict, 
     assert "\n" not in str(e.value)
 
 
+def test_origins_name_the_nearest_file_of_the_chain_that_gives_each_key(tmp_path: Path, capsys) -> None:
+    (tmp_path / "sub").mkdir()
+    base = _write(tmp_path / "base.toml", 'name = "base"\n[loop]\nepochs = 300\nlr = 2e-3\n[aug]\ncrop = 0.9\n')
+    mid = _write(tmp_path / "sub" / "mid.toml", 'extends = "../base.toml"\nname = "mid"\n[loop]\nepochs = 80\n')
+    top = _write(tmp_path / "sub" / "top.toml", 'extends = "mid.toml"\n[aug]\ncrop = 0.8\n')
+    assert [p.resolve() for p in cfgio.extends_chain(top)] == [top.resolve(), mid.resolve(), base.resolve()]
+    got = {k: (v, f.resolve()) for k, (v, f) in cfgio.origins(top).items()}
+    assert got == {"name": ("mid", mid.resolve()), "loop.epochs": (80, mid.resolve()),
+                   "loop.lr": (2e-3, base.resolve()), "aug.crop": (0.8, top.resolve())}
+    assert cfgio.show_main([str(top)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"# {top} <- ") and lines[0].endswith("base.toml")
+    by_key = {ln.split("=")[0].strip(): ln for ln in lines[1:]}
+    assert by_key["aug.crop"].endswith("= 0.8")  # the file's own key: no origin mark
+    assert by_key["loop.lr"].endswith("base.toml") and "= 0.002" in by_key["loop.lr"]
+    # a bad chain is the one-line ConfigError, exit 2
+    _write(tmp_path / "bad.toml", 'extends = "gone.toml"\n')
+    assert cfgio.show_main([str(tmp_path / "bad.toml")]) == 2
+    assert "gone.toml: no such file" in capsys.readouterr().err
+
+
 def test_shipped_variant_recipes_are_their_base_with_only_their_own_keys_changed() -> None:
     """Each variant recipe resolves to its base with exactly the keys it gives changed, nothing else (that the
     running ResNet's variant still gives its kept state's config is tests/optimize/test_state.py's check)."""
