@@ -1,5 +1,6 @@
 """Typed configs from TOML/dicts (nested dataclasses, unknown keys are errors naming the key and the file), the
 one logging setup, and the one CLI every stage's ``main()`` is: ``--config/--set/--out`` plus its input artifacts.
+``python -m ferry.config FILE`` prints a config file as the stages read it (its ``extends`` chain resolved).
 
 Ground floor: imports nothing of ours.
 """
@@ -229,7 +230,7 @@ def show_main(argv: list[str] | None = None) -> int:
     print(f"# {args.file}" + "".join(f" <- {f}" for f in chain[1:]))
     width = max((len(k) for k in got), default=0)
     for k, (v, f) in got.items():
-        print(f"{k.ljust(width)} = {json.dumps(v)}" + ("" if f == chain[0] else f"  # {f}"))
+        print(f"{k.ljust(width)} = {json.dumps(v, default=str)}" + ("" if f == chain[0] else f"  # {f}"))
     return 0
 
 
