@@ -90,9 +90,11 @@ class CpuClock:
 
 
 def bf16_pays(flags: Iterable[str] | None = None) -> bool:
-    """Whether torch's bf16 autocast beats fp32 on this CPU: only with AMX-BF16 tiles (BENCHMARKS.md, "Training
-    throughput": 2.4-2.7x faster there; slower on AVX2 and on AVX-512-BF16 without AMX)."""
-    return "amx_bf16" in isa(flags)
+    """Whether torch's bf16 autocast beats fp32 on this CPU for ferry's conv nets: with bf16 units — AMX-BF16 tiles
+    (BENCHMARKS.md, "Training throughput": 2.4-2.7x faster) or AVX512-BF16 dot products (2.0x on a Zen 4 EPYC
+    without AMX, 2026-12-24); slower where bf16 is emulated (AVX2, AVX-512 without bf16). Depthwise nets lose under
+    bf16 even with AMX: their recipes say ``bf16 = false``."""
+    return bool({"amx_bf16", "avx512_bf16"} & set(isa(flags)))
 
 
 def hardware() -> dict[str, Any]:

@@ -122,7 +122,7 @@ class LoopConfig:
 
 def bf16_auto(device: str = "auto", flags: list[str] | None = None) -> bool:
     """``loop.bf16 = "auto"``: bf16 where it pays — on a CUDA device (``device`` "cuda", or "auto" with a GPU
-    visible) or a CPU with AMX-BF16 (``ferry.hostinfo.bf16_pays``); fp32 elsewhere."""
+    visible) or a CPU with bf16 units, AMX-BF16 or AVX512-BF16 (``ferry.hostinfo.bf16_pays``); fp32 elsewhere."""
     on_gpu = device == "cuda" or (device == "auto" and torch.cuda.is_available())
     return bool(on_gpu or (bf16_pays() if flags is None else bf16_pays(flags)))
 
@@ -526,7 +526,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     if device.type != "cpu":
         log.info("%s: training on %s (%s)", desc, device, torch.cuda.get_device_name(device))
     elif cfg.bf16 and rank == 0 and not bf16_pays():
-        log.warning("%s: loop.bf16 = true on a CPU without AMX-BF16 (ISA: %s): bf16 autocast is slower than fp32 "
+        log.warning("%s: loop.bf16 = true on a CPU without bf16 units (AMX-BF16 or AVX512-BF16; ISA: %s): bf16 autocast is slower than fp32 "
                     "here; it is a per-host switch outside the resume fingerprint, so set loop.bf16 = \"auto\" or "
                     "false (e.g. nox -s distill -- --set distill.loop.bf16=false) and resume", desc, " ".join(isa()) or "unknown")
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]

@@ -151,9 +151,10 @@ def test_the_stage_clis_refuse_bad_input_with_exit_2(tmp_path, caplog, module, a
 
 
 # ------------------------------------------------------------------------ hostinfo
-def test_bf16_pays_only_with_amx_tiles():
+def test_bf16_pays_only_with_bf16_units():
     assert hostinfo.bf16_pays(["avx2", "fma", "amx_bf16"])
-    assert not hostinfo.bf16_pays(["avx2", "fma"]) and not hostinfo.bf16_pays(["avx512f", "avx512_bf16"])
+    assert hostinfo.bf16_pays(["avx2", "avx512f", "avx512_bf16"])  # Zen 4: 2.0x fp32 (BENCHMARKS, 2026-12-24)
+    assert not hostinfo.bf16_pays(["avx2", "fma"]) and not hostinfo.bf16_pays(["avx512f", "avx512_vnni"])
 
 
 def test_isa_is_one_ordered_list():

@@ -373,7 +373,8 @@ def test_bf16_auto_is_resolved_per_host_when_the_config_is_built(monkeypatch: py
     from ferry import config as cfgio
 
     assert trainer.bf16_auto("cpu", ["avx2", "fma"]) is False
-    assert trainer.bf16_auto("cpu", ["avx512f", "avx512_bf16"]) is False  # bf16 instructions without AMX: slow
+    assert trainer.bf16_auto("cpu", ["avx512f", "avx512_vnni"]) is False  # AVX-512 without bf16: emulated, slow
+    assert trainer.bf16_auto("cpu", ["avx512f", "avx512_bf16"]) is True  # AVX512-BF16 without AMX: 2x (Zen 4)
     assert trainer.bf16_auto("cpu", ["avx512f", "amx_bf16"]) is True
     assert trainer.bf16_auto("cuda", ["avx2"]) is True
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
@@ -392,7 +393,7 @@ def test_bf16_auto_is_resolved_per_host_when_the_config_is_built(monkeypatch: py
 def test_resume_ignores_execution_only_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                  caplog: pytest.LogCaptureFixture) -> None:
     """A run started with bf16 on an AMX host resumes in fp32 with other threads elsewhere (same recipe); bf16 on a
-    CPU without AMX-BF16 says it is the slow choice there and how to switch it off."""
+    CPU without bf16 units says it is the slow choice there and how to switch it off."""
     x, y = _data()
     base = dict(epochs=2, batch_size=32, lr=3e-3, seed=0, patience=100)
     fp = {"config": {"loop": {**base, "bf16": True, "threads": 2}}}
@@ -402,7 +403,7 @@ def test_resume_ignores_execution_only_settings(tmp_path: Path, monkeypatch: pyt
         trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
                     trainer.LoopConfig(**base, bf16=True, threads=1), augment.AugConfig(), tmp_path,
                     fingerprint=fp, max_epochs_this_run=1)
-    assert [r for r in caplog.records if "without AMX-BF16" in r.getMessage() and "loop.bf16=false" in r.getMessage()]
+    assert [r for r in caplog.records if "without bf16 units" in r.getMessage() and "loop.bf16=false" in r.getMessage()]
     caplog.clear()
     fp2 = {"config": {"loop": {**base, "bf16": False, "threads": 1}}}
     with caplog.at_level(logging.WARNING, logger=trainer.log.name):
@@ -410,7 +411,7 @@ def test_resume_ignores_execution_only_settings(tmp_path: Path, monkeypatch: pyt
                          trainer.LoopConfig(**base, bf16=False, threads=1), augment.AugConfig(), tmp_path,
                          fingerprint=fp2)
     assert st.epoch == 2 and len(st.history) == 2
-    assert not [r for r in caplog.records if "AMX-BF16" in r.getMessage()]
+    assert not [r for r in caplog.records if "without bf16 units" in r.getMessage()]
     fp3 = {"config": {"loop": {**base, "lr": 1e-3, "bf16": False, "threads": 1}}}  # a real change is refused
     with pytest.raises(trainer.ResumeError, match="belongs to another run"):
         trainer.fit(registry.build("fer_vgg", widths=(4, 8), depth=1), x, y, x[:32], y[:32], Preprocess(),
