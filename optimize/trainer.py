@@ -526,9 +526,10 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
     if device.type != "cpu":
         log.info("%s: training on %s (%s)", desc, device, torch.cuda.get_device_name(device))
     elif cfg.bf16 and rank == 0 and not bf16_pays():
-        log.warning("%s: loop.bf16 = true on a CPU without bf16 units (AMX-BF16 or AVX512-BF16; ISA: %s): bf16 autocast is slower than fp32 "
-                    "here; it is a per-host switch outside the resume fingerprint, so set loop.bf16 = \"auto\" or "
-                    "false (e.g. nox -s distill -- --set distill.loop.bf16=false) and resume", desc, " ".join(isa()) or "unknown")
+        log.warning("%s: loop.bf16 = true on a CPU without bf16 units (AMX-BF16 or AVX512-BF16; ISA: %s): bf16 "
+                    "autocast is slower than fp32 here; it is a per-host switch outside the resume fingerprint, so "
+                    "set loop.bf16 = \"auto\" or false (e.g. nox -s distill -- --set distill.loop.bf16=false) and "
+                    "resume", desc, " ".join(isa()) or "unknown")
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
