@@ -175,6 +175,15 @@ def stage_configs(recipe: Recipe, source: str) -> tuple[PruneConfig, ExportConfi
     return p, replace(e, parity_source=e.parity_source or source), replace(q, calib_source=q.calib_source or source)
 
 
+def with_card_teacher(recipe: Recipe) -> Recipe:
+    """The recipe whose ``teacher_checkpoint`` is an ensemble card, with that card as ``[distill] teacher`` (how
+    distill and a later prune stage name it); any other recipe as it is."""
+    tck = recipe.teacher_checkpoint
+    if tck and ensemble_card.is_card(Path(tck)):
+        return replace(recipe, distill=replace(recipe.distill, teacher=str(Path(tck))))
+    return recipe
+
+
 def run(recipe: Recipe, resume_from: str | Path | None = None) -> dict[str, Artifact]:
     """Run the recipe's stages into ``out_dir``, holding its lock (a second run into the same folder is refused;
     under torchrun, rank 0 holds it for every rank). ``resume_from``: a state kept by ``optimize.state keep`` (a
@@ -218,7 +227,7 @@ def _run(recipe: Recipe) -> dict[str, Artifact]:
     teacher: Artifact | TeacherSignal | None = None  # what pruning recovery learns from
     teacher_ref = recipe.teacher_checkpoint  # how a later stage names the teacher (distil into the pruned net)
     if tck is not None and ensemble_card.is_card(tck):  # an ensemble card teaches; its member 0 heads the lineage
-        recipe = replace(recipe, distill=replace(recipe.distill, teacher=str(tck)))
+        recipe = with_card_teacher(recipe)
         teacher = TeacherSignal.from_card(tck, recipe.distill.teacher_tta, recipe.distill.merge)
         arts["teacher"] = teacher.members[0]
         log.info("pipeline: teacher = ensemble card %s (%d members, weights %s, member TTA %s, merge %s)", tck,

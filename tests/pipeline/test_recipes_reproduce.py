@@ -9,8 +9,8 @@ the pipeline resolves them:
 
 - ``data.source`` and ``cache_dir`` say where the faces and the cached logits lie, not what they are;
 - a key the record lacks was added after the run: the recipe must leave it at its default (what the run had);
-- ``[distill] teacher`` left empty is the recipe's ``teacher_checkpoint`` when that is an ensemble card; a
-  prune-first recipe's ``init_checkpoint`` is its prune stage's output; ``[prune]`` inherits through
+- ``[distill] teacher`` is the recipe's ``teacher_checkpoint`` when that is an ensemble card
+  (:func:`pipeline.run.with_card_teacher`); a prune-first recipe's ``init_checkpoint`` is its prune stage's output; ``[prune]`` inherits through
   :func:`pipeline.run.stage_configs`;
 - a model's ``input_size`` / ``color`` / ``interpolation`` / ``mean`` / ``std`` left empty are the arch's: compared
   as the preprocessing the record holds.
@@ -26,13 +26,12 @@ from typing import Any
 import pytest
 
 from ferry import config as cfgio
-from models import ensemble as ensemble_card
 from models.artifact import Artifact
 from optimize.distill import DistillConfig
 from optimize.prune import PruneConfig
 from optimize.teacher import ModelConfig, TeacherConfig
 from optimize.trainer import _semantic
-from pipeline.run import Recipe, load_recipe, stage_configs
+from pipeline.run import Recipe, load_recipe, stage_configs, with_card_teacher
 
 REPO = Path(__file__).resolve().parents[2]
 REFERENCE = REPO / "models" / "reference"
@@ -83,10 +82,8 @@ def _record(name: str) -> Artifact | None:
 
 def _pipeline_checks(recipe: Recipe) -> list[tuple[str, Any, ModelConfig | None, str]]:
     """(stage, the config that stage runs under, its model, the model's key) for the recipe's distill and prune."""
-    prune_cfg = stage_configs(recipe, "")[0]
-    distill_cfg = recipe.distill
-    if not distill_cfg.teacher and recipe.teacher_checkpoint and ensemble_card.is_card(recipe.teacher_checkpoint):
-        distill_cfg = dataclasses.replace(distill_cfg, teacher=recipe.teacher_checkpoint)
+    recipe = with_card_teacher(recipe)  # as the pipeline runs it
+    prune_cfg, distill_cfg = stage_configs(recipe, "")[0], recipe.distill
     out = []
     for stage in recipe.stages:
         if stage == "distill":
