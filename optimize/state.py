@@ -246,7 +246,8 @@ def weights(state: Path, out: Path) -> Path:
     """Write the model of the last epoch of the training state in ``state`` (a work folder, or a run or kept folder
     with one work folder holding a resume state) to ``out``: a ferry checkpoint with the card of the folder's best
     checkpoint, its ``epoch`` and ``val_acc`` those of the last epoch, and ``weights_of`` naming the resume state;
-    plus an Artifact record beside it (unfinished, role: the last epoch's weights). Returns ``out``."""
+    plus an Artifact record beside it (role: the last epoch's weights; unfinished unless that epoch is the last of
+    the run's ``loop.epochs``). Returns ``out``."""
     from models import checkpoint
     from models.artifact import Artifact
 
@@ -280,11 +281,14 @@ def weights(state: Path, out: Path) -> Path:
     checkpoint.save_model(out, model, card)
     fp = meta["extra"].get("fingerprint", {})
     cfg = fp.get("config", {}) if isinstance(fp.get("config"), dict) else {}
+    total = (cfg.get("loop") or {}).get("epochs") if isinstance(cfg.get("loop"), dict) else None
+    finished = isinstance(total, int) and st["epoch"] >= total  # the state of a run's last epoch: a result
     Artifact.create(name=f"{cfg.get('name') or work.parent.name}.e{st['epoch']:04d}",
                     stage=_stage_of(work.parent.name, meta), path=out, config=cfg,
                     preprocessing=card["preprocessing"], labels=card.get("labels"),
-                    metrics={"unfinished": True, "role": f"the weights of epoch {st['epoch']} (the last of the "
-                             "state), not its best", "epoch": st["epoch"], "val_acc": last.get("val_acc"),
+                    metrics={"unfinished": not finished, "role": f"the weights of epoch {st['epoch']} (the last of "
+                             + (f"the run's {total} epochs" if finished else "the state") + "), not its best by "
+                             "validation", "epoch": st["epoch"], "val_acc": last.get("val_acc"),
                              "history": st["history"], "data_hash": fp.get("data"),
                              "weights_of": card["weights_of"]}).save()
     log.info("state: wrote the weights of epoch %d of %s -> %s (val %.4f; best %.4f at %d)", st["epoch"], work, out,

@@ -33,6 +33,7 @@ from tqdm import tqdm
 from ferry import deadline as stop_by
 from ferry.hostinfo import bf16_pays, isa
 from ferry.io import atomic_path, folder_lock
+from ferry_robot import tta as tta_mod
 from ferry_robot.preprocess import Preprocess
 from models.predict import TorchPredictor, predict
 from optimize import augment
@@ -74,6 +75,11 @@ class LoopConfig:
     plateau_factor: float = 0.5
     plateau_patience: int = 3
     patience: int = 10  # early stopping: epochs without a better validation accuracy
+    # The TTA of the validation pass that picks the best epoch (and drives early stopping and the plateau schedule):
+    # "none" | "flip" | "tencrop" (ferry_robot.tta). A crop-trained teacher (aug.crop) is meant for ten-crop
+    # testing, and on plain faces it is judged at a scale it never trained on: pick its epoch as it will be tested.
+    # Costs that TTA's views (10 for tencrop) on the validation slice each epoch.
+    val_tta: str = "none"
     label_smoothing: float = 0.0
     # Batch mixing (issue 20): with probability mix_p a batch is mixed with a shuffled copy of itself, by mixup
     # (pixels blended with weight lam ~ Beta(mixup_alpha, mixup_alpha)) or CutMix (a box of area 1 - lam pasted,
@@ -112,6 +118,8 @@ class LoopConfig:
             errs.append(f"label_smoothing must be in [0, 1), got {self.label_smoothing}")
         if self.device not in DEVICES:
             errs.append(f"device must be one of {list(DEVICES)}, got {self.device!r}")
+        if self.val_tta not in tta_mod.MODES:
+            errs.append(f"val_tta must be one of {list(tta_mod.MODES)}, got {self.val_tta!r}")
         if self.bf16 == "auto" and not errs:
             object.__setattr__(self, "bf16", bf16_auto(self.device))
         elif not isinstance(self.bf16, bool):
@@ -144,9 +152,11 @@ EXECUTION_KEYS = ("bf16", "threads", "device")
 
 def _inert(loop: dict[str, Any], key: str) -> bool:
     """A loop setting that changes nothing in this run (SGD's momentum under Adam, mixing settings with mixing
-    off): left out of the fingerprint, so runs started before the setting existed still resume."""
+    off, the validation's TTA left at "none"): left out of the fingerprint, so runs started before the setting existed still resume."""
     if key == "momentum":
         return loop.get("optimizer") != "sgd"
+    if key == "val_tta":
+        return loop.get("val_tta", "none") == "none"
     if key in ("mixup_alpha", "cutmix_alpha", "mix_p"):
         return not (loop.get("mix_p", 1.0) > 0 and (loop.get("mixup_alpha", 0) > 0 or loop.get("cutmix_alpha", 0) > 0))
     return False
@@ -232,10 +242,10 @@ def train_memory_format(model: nn.Module, device: torch.device) -> torch.memory_
 
 @torch.no_grad()
 def predict_logits(model: nn.Module, images: np.ndarray, pre: Preprocess, batch_size: int = 256,
-                   progress: bool = False, desc: str = "eval") -> np.ndarray:
-    """Logits for uint8 face crops through the contract, no TTA (``models.predict``, on the model's device, in the
-    channels-last format training uses)."""
-    return predict(TorchPredictor(model, pre, channels_last=True), images, "none", batch_size,
+                   progress: bool = False, desc: str = "eval", tta: str = "none") -> np.ndarray:
+    """Logits for uint8 face crops through the contract, no TTA unless ``tta`` names one (``models.predict``: its
+    views merged as the robot merges them; on the model's device, in the channels-last format training uses)."""
+    return predict(TorchPredictor(model, pre, channels_last=True), images, tta, batch_size,
                    desc if progress else None)
 
 
@@ -626,7 +636,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
         train_time = time.time() - t0
         state.epoch += 1
         if rank == 0:
-            val_logits = predict_logits(model, val_images, pre)
+            val_logits = predict_logits(model, val_images, pre, tta=cfg.val_tta)
             val_acc = float((val_logits.argmax(1) == val_labels).mean()) if len(val_labels) else 0.0
             row = {"epoch": state.epoch, "train_loss": loss_sum / max(seen, 1), "train_acc": correct / max(seen, 1),
                    "val_acc": val_acc, "lr": lr, "epoch_s": train_time, "img_per_s": seen * world / train_time}

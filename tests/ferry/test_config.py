@@ -157,7 +157,8 @@ def test_shipped_variant_recipes_are_their_base_with_only_their_own_keys_changed
            ("teacher_resnet32_crop80", "teacher_vgg48_crop300_decay137", "fer2013_ens_context60_fast90_kd")}
     base = cfgio.read_toml(root / "teacher_resnet32_crop300.toml")
     assert got["teacher_resnet32_crop80"] == {**base, "name": "fer_resnet_w32.crop80.fer2013",
-                                              "loop": {**base["loop"], "epochs": 80}}
+                                              "loop": {**base["loop"], "epochs": 80, "val_tta": "none"}}
+    assert base["loop"]["val_tta"] == "tencrop"  # the base picks its epoch by ten-crop; the 80-epoch run as it ran
     base = cfgio.read_toml(root / "teacher_vgg48_crop300.toml")
     assert got["teacher_vgg48_crop300_decay137"] == {
         **base, "name": "fer_vgg_w48.crop300.decay137.fer2013",

@@ -145,7 +145,11 @@ def test_weights_writes_the_last_epoch_not_the_best_and_a_recipe_can_start_from_
     assert card["epoch"] == 3 and card["val_acc"] == hist[-1]["val_acc"]
     assert card["weights_of"]["best_epoch"] == meta["state"]["best_epoch"]
     art = Artifact.load(out)  # the record verifies the file
-    assert art.metrics["unfinished"] is True and art.metrics["epoch"] == 3 and art.name == "tiny.student.e0003"
+    assert art.metrics["epoch"] == 3 and art.name == "tiny.student.e0003"
+    assert art.metrics["unfinished"] is False and "the run's 3 epochs" in art.metrics["role"]  # epoch 3 of 3
+    _fit(tmp_path / "half" / "teacher" / "work", 3, max_run=2)
+    half = Artifact.load(state.weights(tmp_path / "half", tmp_path / "e2.safetensors"))
+    assert half.metrics["unfinished"] is True and half.metrics["epoch"] == 2 and "the state" in half.metrics["role"]
 
     fresh = registry.build("fer_vgg", widths=(4, 8), depth=1)
     rec = pretrained.load_pretrained(fresh, str(out), "fer_vgg")  # a recipe's model.pretrained = that file

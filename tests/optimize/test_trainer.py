@@ -556,12 +556,36 @@ def test_runs_from_before_the_new_settings_keep_their_fingerprint() -> None:
     a resume state written before they existed is still this run's."""
     from dataclasses import asdict
     old = {k: v for k, v in asdict(trainer.LoopConfig()).items()
-           if k not in ("momentum", "mixup_alpha", "cutmix_alpha", "mix_p")}
+           if k not in ("momentum", "mixup_alpha", "cutmix_alpha", "mix_p", "val_tta")}
     new = asdict(trainer.LoopConfig())
     assert trainer._semantic({"loop": new}) == trainer._semantic({"loop": old})
-    sgd = asdict(trainer.LoopConfig(optimizer="sgd", mixup_alpha=0.2))
-    assert "momentum" in trainer._semantic({"loop": sgd})["loop"] and "mixup_alpha" in trainer._semantic(
-        {"loop": sgd})["loop"]
+    sgd = asdict(trainer.LoopConfig(optimizer="sgd", mixup_alpha=0.2, val_tta="tencrop"))
+    got = trainer._semantic({"loop": sgd})["loop"]
+    assert "momentum" in got and "mixup_alpha" in got and got["val_tta"] == "tencrop"
+
+
+def test_the_best_epoch_is_picked_under_the_validation_tta(tmp_path: Path, monkeypatch) -> None:
+    """``loop.val_tta = "tencrop"``: each epoch's val_acc is the ten-crop accuracy on the validation slice (what a
+    crop-trained teacher is tested with), computed by the robot's predictor; a bad mode is refused by name."""
+    calls = []
+    real = trainer.predict_logits
+
+    def spy(*a, **k):
+        calls.append(k.get("tta", "none"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(trainer, "predict_logits", spy)
+    torch.manual_seed(0)
+    model = registry.build("fer_vgg", widths=(4, 8), depth=1)
+    x, y = _data()
+    cfg = trainer.LoopConfig(epochs=2, batch_size=32, lr=3e-3, threads=1, patience=100, val_tta="tencrop")
+    st = trainer.fit(model, x, y, x[:48], y[:48], Preprocess(), cfg, augment.AugConfig(), tmp_path / "w",
+                     fingerprint={"t": 1})
+    assert calls == ["tencrop", "tencrop"]
+    want = float((real(model, x[:48], Preprocess(), tta="tencrop").argmax(1) == y[:48]).mean())
+    assert st.history[-1]["val_acc"] == pytest.approx(want)  # the model is left with the last epoch's weights
+    with pytest.raises(ValueError, match="val_tta must be one of"):
+        trainer.LoopConfig(val_tta="fivecrop")
 
 
 def test_crop_training_takes_random_crops_inside_the_face() -> None:
