@@ -152,7 +152,8 @@ EXECUTION_KEYS = ("bf16", "threads", "device")
 
 def _inert(loop: dict[str, Any], key: str) -> bool:
     """A loop setting that changes nothing in this run (SGD's momentum under Adam, mixing settings with mixing
-    off, the validation's TTA left at "none"): left out of the fingerprint, so runs started before the setting existed still resume."""
+    off, the validation's TTA left at "none"): left out of the fingerprint, so runs started before the setting
+    existed still resume."""
     if key == "momentum":
         return loop.get("optimizer") != "sgd"
     if key == "val_tta":
