@@ -302,7 +302,7 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Any 
             st = _recover(model, data, pre, cfg, work / f"recover{k}", step_kd, fp, f"prune {k}/{cfg.steps}")
             row.update(val_acc=st.best_acc, best_epoch=st.best_epoch, history=st.history)
         else:
-            logits = trainer.predict_logits(model, data.val_x, pre)
+            logits = trainer.predict_logits(model, data.val_x, pre, tta=cfg.loop.val_tta)  # as recovery would
             row["val_acc"] = float((logits.argmax(1) == data.val_y).mean())
         history_rows.append(row)
         model = model.to(memory_format=torch.contiguous_format)

@@ -281,7 +281,7 @@ def weights(state: Path, out: Path) -> Path:
     checkpoint.save_model(out, model, card)
     fp = meta["extra"].get("fingerprint", {})
     cfg = fp.get("config", {}) if isinstance(fp.get("config"), dict) else {}
-    total = (cfg.get("loop") or {}).get("epochs") if isinstance(cfg.get("loop"), dict) else None
+    total = cfg["loop"].get("epochs") if isinstance(cfg.get("loop"), dict) else None
     finished = isinstance(total, int) and st["epoch"] >= total  # the state of a run's last epoch: a result
     Artifact.create(name=f"{cfg.get('name') or work.parent.name}.e{st['epoch']:04d}",
                     stage=_stage_of(work.parent.name, meta), path=out, config=cfg,

@@ -156,3 +156,23 @@ def test_recovery_cache_is_the_distill_stages_with_its_tta(tmp_path, data, src):
     assert plain.roots != built.roots and plain.members[0].meta["tta"] == "none"
     with pytest.raises(ValueError, match="teacher_tta"):
         _cfg(teacher_tta="fivecrop")
+
+
+def test_a_step_without_recovery_reports_validation_under_the_loops_tta(tmp_path, data, src, monkeypatch):
+    """``loop.val_tta`` is the TTA of every validation figure of the stage: a step with recovery reports its
+    recovery's (trainer.fit), a step without one the pruned net's under the same TTA."""
+    from optimize import trainer
+
+    real, asked = trainer.predict_logits, []
+
+    def spy(model, images, *a, **k):
+        asked.append((len(images), k.get("tta", "none")))
+        return real(model, images, *a, **k)
+
+    monkeypatch.setattr(trainer, "predict_logits", spy)
+    cfg = _cfg(steps=1, recovery_epochs=0, loop=LoopConfig(epochs=1, batch_size=32, val_tta="flip"))
+    art = P.prune(src, cfg, tmp_path / "out", prepared=data)
+    model, _ = checkpoint.load_model(art.path)
+    flip = float((trainer.predict_logits(model, data.val_x, PRE, tta="flip").argmax(1) == data.val_y).mean())
+    assert art.metrics["steps"][0]["val_acc"] == pytest.approx(flip)
+    assert (len(data.val_x), "flip") in asked and (len(data.val_x), "none") not in asked

@@ -10,8 +10,8 @@ the pipeline resolves them:
 - ``data.source`` and ``cache_dir`` say where the faces and the cached logits lie, not what they are;
 - a key the record lacks was added after the run: the recipe must leave it at its default (what the run had);
 - ``[distill] teacher`` is the recipe's ``teacher_checkpoint`` when that is an ensemble card
-  (:func:`pipeline.run.with_card_teacher`); a prune-first recipe's ``init_checkpoint`` is its prune stage's output; ``[prune]`` inherits through
-  :func:`pipeline.run.stage_configs`;
+  (:func:`pipeline.run.with_card_teacher`); a prune-first recipe's ``init_checkpoint`` is its prune stage's output;
+  ``[prune]`` inherits through :func:`pipeline.run.stage_configs`;
 - a model's ``input_size`` / ``color`` / ``interpolation`` / ``mean`` / ``std`` left empty are the arch's: compared
   as the preprocessing the record holds.
 """
