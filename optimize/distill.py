@@ -29,7 +29,7 @@ from models.artifact import Artifact
 from optimize import augment, trainer
 from optimize.kd import (MERGES, RUNNERS, TEACHER_TTA, CacheMismatch, LogitCache, TeacherError, TeacherSignal,
                          online_loss_fn)
-from optimize.teacher import ModelConfig, card_for, evaluate_split, summary_json
+from optimize.teacher import ModelConfig, card_for, evaluate_split, reported_tta, summary_json
 from optimize.trainer import ResumeError
 
 log = logging.getLogger(__name__)
@@ -153,7 +153,7 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
     if trainer._rank() != 0:
         return None  # type: ignore[return-value]
     best, _ = checkpoint.load_model(best_tmp)
-    test = evaluate_split(best, data.test_x, data.test_y, pre)
+    test = evaluate_split(best, data.test_x, data.test_y, pre, tta=reported_tta(cfg.loop))
     final_card = card(best, {"epoch": state.best_epoch, "val_acc": state.best_acc, "config": asdict(cfg),
                              "data_hash": data.content_hash, "teachers": teachers, "teacher": signal.describe()})
     final = out_dir / f"{cfg.name}.safetensors"

@@ -86,6 +86,12 @@ def evaluate_split(model: torch.nn.Module, x: np.ndarray, y: np.ndarray, pre: Pr
     return result
 
 
+def reported_tta(loop: trainer.LoopConfig) -> tuple[str, ...]:
+    """The TTA modes a stage's end-of-run PublicTest reports beside no TTA: flip (the robot's views) and the run's
+    ``loop.val_tta`` when it is a third mode (ten-crop for a crop-trained net: the TTA its epoch was picked under)."""
+    return ("flip",) + (() if loop.val_tta in ("none", "flip") else (loop.val_tta,))
+
+
 def card_for(cfg_model: ModelConfig, model: torch.nn.Module, pre: Preprocess, extra: dict[str, Any]) -> dict:
     return {"arch": cfg_model.arch, "model_kwargs": dict(cfg_model.model_kwargs), "num_classes": len(LABELS),
             "in_chans": pre.channels, "preprocessing": pre.to_dict(), "labels": list(LABELS),
@@ -118,7 +124,8 @@ def train_teacher(cfg: TeacherConfig, out_dir: Path, src: Artifact | None = None
         return None  # type: ignore[return-value]
     best, _ = checkpoint.load_model(best_tmp)
     # PublicTest on the device the run trained on (a GPU when it had one), then the CPU again for the save
-    test = evaluate_split(best.to(trainer.resolve_device(cfg.loop.device)), data.test_x, data.test_y, pre)
+    test = evaluate_split(best.to(trainer.resolve_device(cfg.loop.device)), data.test_x, data.test_y, pre,
+                          tta=reported_tta(cfg.loop))
     best = best.to("cpu")
     train_s = sum(h["epoch_s"] for h in state.history)
     card = card_for(cfg.model, best, pre, {"epoch": state.best_epoch, "val_acc": state.best_acc,
@@ -135,9 +142,10 @@ def train_teacher(cfg: TeacherConfig, out_dir: Path, src: Artifact | None = None
     )
     art.save()
     log.info("teacher: %s params %.2fM MACs %.0fM, val %.4f, PublicTest %.4f [98%% CI %.4f, %.4f] n=%d "
-             "(flip TTA %.4f), %.0f s (%d epochs, this run %.0f s)", cfg.name, card["params"] / 1e6,
+             "(%s), %.0f s (%d epochs, this run %.0f s)", cfg.name, card["params"] / 1e6,
              card["macs"] / 1e6, state.best_acc, test["accuracy"], test["ci98_low"], test["ci98_high"], test["n"],
-             test["tta"]["flip"]["accuracy"], train_s, state.epoch, time.time() - t0)
+             ", ".join(f"{m} TTA {r['accuracy']:.4f}" for m, r in test["tta"].items()), train_s, state.epoch,
+             time.time() - t0)
     return art
 
 
