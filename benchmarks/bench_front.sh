@@ -18,15 +18,15 @@ mkdir -p "$A"
 source benchmarks/host.sh
 host_txt "$OUT/host.txt"
 CKPTS=(
-  # issue 19's students still training (recipes/fer2013_ens_context_{long,prunekd,resnet}.toml): measured once their
-  # checkpoints are committed under models/reference/, skipped (and said so) before
+  # a student still training is measured once its checkpoint is committed under models/reference/, skipped (and
+  # said so) before
   fer_vgg_w48.fer2013.pruned30.ens3kd.context60            # 60 KD epochs over 20 cached augmentations
   fer_vgg_w48.fer2013.pruned30.ens3kd.context60.pruned12.kd25  # fast artifact, fourth try: 12.5 % more, 25 KD epochs
   fer_vgg_w48.fer2013.pruned30.ens3kd.context60.pruned25.kd40  # fast artifact, third try: 25 % more, 40 KD epochs
   fer_vgg_w48.fer2013.pruned30.ens3kd.context60.pruned25       # fast artifact, second try: 25 % more, 2 x 10 recovery
   fer_vgg_w48.fer2013.ens3kd.context                       # the unpruned w48 distilled (264 M MACs)
   fer_vgg_w48.fer2013.ens3kd.context.pruned30              # ... then pruned 30 %: "prune the KD student"
-  fer_resnet_w32.fer2013.ens3kd.context.pruned40           # the ResNet family, distilled then pruned 40 %
+  fer_resnet_w32.fer2013.pruned40.ens3kd.context           # the ResNet family: pruned 40 %, then distilled into
   fer_vgg_w48.fer2013.pruned30.ens3kd.context.pruned25  # the fast artifact: the context student pruned 25 % more
   fer_vgg_w48.fer2013.pruned30.ens3kd.context  # ensemble-distilled with frame context (release of 2026-12-18)
   fer_vgg_w48.fer2013.pruned30.ens3kd.framed   # ensemble-distilled, robot-framed fine-tune
