@@ -6,12 +6,14 @@
 # TTA: the modes every artifact is measured under (default flip, as the robot runs the release; "flip,none" gives
 # each artifact both points of the front, about twice the time); the profile goes to OUT/profile_<modes>.
 # ROUNDS: interleaved latency rounds (profiles.run --rounds; default 1; 20 on a shared host whose speed drifts).
+# FP32=0: the int8 graphs only (what the robot runs; the fp32 twins are exported, quantize needs them, not profiled).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${1:-reports/front}
 TTA=${TTA:-flip}
 ROUNDS=${ROUNDS:-1}
+FP32=${FP32:-1}
 A=$OUT/artifacts
 : "${FER2013_DIR:?set FER2013_DIR to the FER2013 folder}"
 mkdir -p "$A"
@@ -27,6 +29,7 @@ CKPTS=(
   fer_vgg_w48.fer2013.ens3kd.context                       # the unpruned w48 distilled (264 M MACs)
   fer_vgg_w48.fer2013.ens3kd.context.pruned30              # ... then pruned 30 %: "prune the KD student"
   fer_resnet_w32.fer2013.pruned40.ens3kd.context           # the ResNet family: pruned 40 %, then distilled into
+  fer_vgg_w48.fer2013.pruned20.ens3kd.context              # wider: the w48 pruned 20 % (150 M MACs), then distilled into
   fer_vgg_w48.fer2013.pruned30.ens3kd.context.pruned25  # the fast artifact: the context student pruned 25 % more
   fer_vgg_w48.fer2013.pruned30.ens3kd.context  # ensemble-distilled with frame context (release of 2026-12-18)
   fer_vgg_w48.fer2013.pruned30.ens3kd.framed   # ensemble-distilled, robot-framed fine-tune
@@ -47,7 +50,8 @@ for c in "${CKPTS[@]}"; do
     $PY -m export.onnx_export --src "models/reference/$c.safetensors" --out "$A" >/dev/null
     $PY -m export.quantize --src "$A/$c.onnx.artifact.json" --out "$A" >/dev/null
   fi
-  ARTS+=("$A/$c.onnx" "$A/$c.int8.onnx")
+  [ "$FP32" = 0 ] || ARTS+=("$A/$c.onnx")
+  ARTS+=("$A/$c.int8.onnx")
 done
 $PY -m profiles.run "${ARTS[@]}" models/reference/fer_vgg_w48.fer2013.safetensors --search models/reference \
   --data "$FER2013_DIR" --tta "$TTA" --rounds "$ROUNDS" --out "$OUT/profile_${TTA//,/_}"

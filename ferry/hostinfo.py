@@ -25,6 +25,28 @@ def cpu_model_and_flags() -> tuple[str, list[str]]:
     return model, list(flags)
 
 
+def cpu_id(text: str | None = None) -> str | None:
+    """The first CPU's vendor, family, model and stepping from /proc/cpuinfo (or its ``text``), e.g.
+    "AuthenticAMD family 23 model 49 stepping 0"; None where they are missing. A virtual CPU's "model name" can be
+    as bare as "AMD EPYC", which names no generation (Zen 2 and Zen 4 run the same int8 graph 2x apart), so the
+    timing records carry this beside it."""
+    keys = {"vendor_id": None, "cpu family": None, "model": None, "stepping": None}
+    try:
+        lines = (Path("/proc/cpuinfo").read_text() if text is None else text).splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        if not line.strip():
+            break  # the first CPU's block ends at its blank line
+        key, _, val = line.partition(":")
+        if key.strip() in keys and keys[key.strip()] is None:
+            keys[key.strip()] = val.strip()
+    if keys["cpu family"] is None or keys["model"] is None:
+        return None
+    out = f"{keys['vendor_id'] or 'unknown'} family {keys['cpu family']} model {keys['model']}"
+    return out + (f" stepping {keys['stepping']}" if keys["stepping"] is not None else "")
+
+
 @functools.lru_cache(maxsize=1)
 def _cpuinfo() -> tuple[str, tuple[str, ...]]:
     model, flags = "unknown", []

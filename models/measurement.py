@@ -152,7 +152,9 @@ class ModelIO(_Record):
 class Host(_Record):
     """The measuring host (``profiles.measure.host_info``); ``pinned``: the CPUs a measurement ran on;
     ``other_cpus``: CPUs' worth of other processes' work on them during it (``ferry.hostinfo.CpuClock``; None in
-    reports written before it was measured, which have only the 1-minute load average, read at the end)."""
+    reports written before it was measured, which have only the 1-minute load average, read at the end);
+    ``cpu_id``: vendor, family, model, stepping (``ferry.hostinfo.cpu_id``; None in reports before 2026-12-25 and
+    where /proc/cpuinfo lacks them)."""
     cpu: str
     isa: list[str]
     machine: str
@@ -162,8 +164,9 @@ class Host(_Record):
     cores_requested: int | None = None
     pinned: list[int] | None = None
     other_cpus: float | None = None
+    cpu_id: str | None = None
 
-    OMIT_NONE = ("cores_requested", "pinned", "other_cpus")
+    OMIT_NONE = ("cores_requested", "pinned", "other_cpus", "cpu_id")
 
 
 @dataclass(frozen=True, kw_only=True)

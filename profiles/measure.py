@@ -59,7 +59,7 @@ def host_info(cores: int | None = None) -> dict[str, Any]:
         affinity = list(range(os.cpu_count() or 1))
     import platform
 
-    out = {"cpu": model, "isa": hostinfo.isa(flags), "machine": platform.machine(),
+    out = {"cpu": model, "cpu_id": hostinfo.cpu_id(), "isa": hostinfo.isa(flags), "machine": platform.machine(),
            "cpu_count": os.cpu_count(), "affinity": affinity, "loadavg_1m": round(os.getloadavg()[0], 2)}
     if cores is not None:
         out["cores_requested"] = cores

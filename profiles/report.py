@@ -224,7 +224,8 @@ def markdown(report: ProfileReport, plots: dict[str, str], peers: dict[str, Any]
         "",
         f"Command: `{report.command}`  ",
         f"Data: `{report.data}` (test split: PublicTest, the `test/` images with that file prefix)  ",
-        f"Host: {host.cpu}, ISA {', '.join(host.isa) or '-'}, {host.cpu_count} CPUs; measurements pinned to "
+        f"Host: {host.cpu}{f' ({host.cpu_id})' if host.cpu_id else ''}, ISA {', '.join(host.isa) or '-'}, "
+        f"{host.cpu_count} CPUs; measurements pinned to "
         f"{p['cpu']['cores']} core(s) with `intra_op_num_threads={p['cpu']['cores']}`{spin}  ",
         f"Target: {p['cpu']['model']}; ISA assumed {p['cpu']['isa_required']}, absent {p['cpu']['isa_absent']}; "
         f"verify on the robot with `{p['cpu']['verify']}`",

@@ -165,6 +165,16 @@ def test_isa_is_one_ordered_list():
         assert flag in hostinfo.ISA_FLAGS
 
 
+def test_cpu_id_names_the_first_cpus_family_and_model():
+    block = ("processor\t: {n}\nvendor_id\t: AuthenticAMD\ncpu family\t: {f}\nmodel\t\t: {m}\n"
+             "model name\t: AMD EPYC\nstepping\t: 0\nflags\t\t: fpu avx2\n\n")
+    text = block.format(n=0, f=23, m=49) + block.format(n=1, f=25, m=17)  # "model name" alone is the same for both
+    assert hostinfo.cpu_id(text) == "AuthenticAMD family 23 model 49 stepping 0"
+    assert hostinfo.cpu_id("processor\t: 0\nmodel name\t: QEMU\n") is None  # no family: nothing made up
+    real = hostinfo.cpu_id()
+    assert real is None or " family " in real
+
+
 def test_cpu_busy_counts_the_named_cpus_busy_columns():
     stat = ("cpu  900 10 300 5000 40 5 5 7 0 0\n"   # user nice system idle iowait irq softirq steal guest guest_nice
             "cpu0 400 0 100 2500 20 2 3 3 0 0\n"

@@ -373,7 +373,7 @@ def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_di
     files = sorted((REPO / "models/reference/logits/members").glob("*/epoch_*.safetensors"))
     assert len(files) >= 3, "the committed cache holds at least one epoch of each member"
     names = ("fer2013_ens_context", "fer2013_ens_context_long", "fer2013_ens_context_fast",
-             "fer2013_ens_context_prunekd", "fer2013_ens_context_resnet",
+             "fer2013_ens_context_prunekd", "fer2013_ens_context_resnet", "fer2013_ens_context_w48p20",
              "fer2013_ens_context60_fast", "fer2013_ens_context60_fast_kd",
              "fer2013_ens_context60_fast90_kd")  # every student of this teacher reads it
     recipes = [pipeline.load_recipe(REPO / "recipes" / f"{n}.toml").with_data(str(fer2013_dir)) for n in names]
