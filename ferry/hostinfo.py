@@ -29,13 +29,21 @@ def cpu_id(text: str | None = None) -> str | None:
     """The first CPU's vendor, family, model and stepping from /proc/cpuinfo (or its ``text``), e.g.
     "AuthenticAMD family 23 model 49 stepping 0"; None where they are missing. A virtual CPU's "model name" can be
     as bare as "AMD EPYC", which names no generation (Zen 2 and Zen 4 run the same int8 graph 2x apart), so the
-    timing records carry this beside it."""
-    keys = {"vendor_id": None, "cpu family": None, "model": None, "stepping": None}
+    timing records carry this beside it. This host's is read once per process."""
+    return _cpu_id_here() if text is None else _parse_cpu_id(text)
+
+
+@functools.lru_cache(maxsize=1)
+def _cpu_id_here() -> str | None:
     try:
-        lines = (Path("/proc/cpuinfo").read_text() if text is None else text).splitlines()
+        return _parse_cpu_id(Path("/proc/cpuinfo").read_text())
     except OSError:
         return None
-    for line in lines:
+
+
+def _parse_cpu_id(text: str) -> str | None:
+    keys: dict[str, str | None] = {"vendor_id": None, "cpu family": None, "model": None, "stepping": None}
+    for line in text.splitlines():
         if not line.strip():
             break  # the first CPU's block ends at its blank line
         key, _, val = line.partition(":")
