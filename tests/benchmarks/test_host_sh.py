@@ -15,6 +15,9 @@ def test_host_txt_names_the_cpu_its_isa_flags_and_the_date(tmp_path):
     assert len(lines) == 3, lines
     assert lines[0].startswith("Model name:")
     cpuinfo = Path("/proc/cpuinfo").read_text()
+    family = re.search(r"^cpu family\s*:\s*(\d+)", cpuinfo, re.M)
+    if family:  # x86: the generation, which "AMD EPYC" alone does not name
+        assert f" family {family.group(1)} model " in lines[0], lines[0]
     flags = set(lines[1].split())
     assert flags <= {"avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8"}
     assert ("avx2" in flags) == bool(re.search(r"\bavx2\b", cpuinfo))
