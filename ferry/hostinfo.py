@@ -21,7 +21,7 @@ ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx
 def cpu_model_and_flags() -> tuple[str, list[str]]:
     """("model name" of the first CPU, its flags); ("unknown", []) where /proc/cpuinfo is missing. Read once per
     process (a CPU does not change under a running process); each call returns its own list."""
-    model, flags = _cpuinfo()
+    model, flags, _ = _cpuinfo()
     return model, list(flags)
 
 
@@ -29,16 +29,8 @@ def cpu_id(text: str | None = None) -> str | None:
     """The first CPU's vendor, family, model and stepping from /proc/cpuinfo (or its ``text``), e.g.
     "AuthenticAMD family 23 model 49 stepping 0"; None where they are missing. A virtual CPU's "model name" can be
     as bare as "AMD EPYC", which names no generation (Zen 2 and Zen 4 run the same int8 graph 2x apart), so the
-    timing records carry this beside it. This host's is read once per process."""
-    return _cpu_id_here() if text is None else _parse_cpu_id(text)
-
-
-@functools.lru_cache(maxsize=1)
-def _cpu_id_here() -> str | None:
-    try:
-        return _parse_cpu_id(Path("/proc/cpuinfo").read_text())
-    except OSError:
-        return None
+    timing records carry this beside it. This host's comes from the one read of /proc/cpuinfo per process."""
+    return _cpuinfo()[2] if text is None else _parse_cpu_id(text)
 
 
 def _parse_cpu_id(text: str) -> str | None:
@@ -56,17 +48,19 @@ def _parse_cpu_id(text: str) -> str | None:
 
 
 @functools.lru_cache(maxsize=1)
-def _cpuinfo() -> tuple[str, tuple[str, ...]]:
+def _cpuinfo() -> tuple[str, tuple[str, ...], str | None]:
+    """(model name, flags, :func:`cpu_id`) of the first CPU, from one read of /proc/cpuinfo."""
     model, flags = "unknown", []
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and model == "unknown":
-                model = line.split(":", 1)[1].strip()
-            if line.startswith("flags") and not flags:
-                flags = line.split(":", 1)[1].split()
+        text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        pass
-    return model, tuple(flags)
+        return model, (), None
+    for line in text.splitlines():
+        if line.startswith("model name") and model == "unknown":
+            model = line.split(":", 1)[1].strip()
+        if line.startswith("flags") and not flags:
+            flags = line.split(":", 1)[1].split()
+    return model, tuple(flags), _parse_cpu_id(text)
 
 
 def isa(flags: Iterable[str] | None = None) -> list[str]:

@@ -221,6 +221,7 @@ def test_cpuinfo_is_read_once_and_each_caller_gets_its_own_list(monkeypatch) -> 
         first = hostinfo.cpu_model_and_flags()
         first[1].append("not-a-flag")  # a caller's list is its own
         assert hostinfo.cpu_model_and_flags()[1] == first[1][:-1] and "not-a-flag" not in hostinfo.isa()
+        hostinfo.cpu_id()  # the family/model come from the same read
         assert reads.count("/proc/cpuinfo") == (1 if Path("/proc/cpuinfo").exists() else 0)
     finally:
         hostinfo._cpuinfo.cache_clear()
