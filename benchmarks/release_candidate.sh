@@ -13,12 +13,17 @@
 # profiles. PROMOTE=0 applies the rule without moving `current`. The previous bundles are kept. PER_CLASS (default
 # 100) is bench_robot.py's --per-class: faces per emotion in the robot-crop benchmark, on the validation slice and on
 # the test faces; 1000 takes all of them (2,834 / 3,589). AGAINST must come from a run with the same PER_CLASS.
+# TTA (default flip) is the candidate's operating point: the first profile, the bundle, its gate and its paired tests
+# are taken in that mode (TTA=none: a bundle without TTA; the crowd profile measures flip and none either way).
+# REFS adds paired references (space-separated PATH[@TTA]) to the fixed ones: current, the ensemble, fer2013_w48p30.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 : "${FER2013_DIR:?set FER2013_DIR to the FER2013 folder}" "${RUN:?}" "${NAME:?}" "${BUNDLE:?}" "${REF:?}" \
   "${AGAINST:?the bench_robot.py --json-out of the current release}"
 TAG=${TAG:-${BUNDLE#fer2013_}}
+TTA=${TTA:-flip}
+case "$TTA" in flip|none) ;; *) echo "release_candidate: TTA=$TTA: give flip or none" >&2; exit 2;; esac
 OUT=${OUT:-reports/$TAG}
 B=models/release/$BUNDLE
 INT8=$RUN/int8/$NAME.int8.onnx
@@ -35,27 +40,28 @@ host_txt "$OUT/host.txt"
 
 # the teacher its lineage names (a committed reference) is found under --search and measured beside it
 $PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" \
-  --search models/reference --data "$FER2013_DIR" --tta flip --out "$OUT/profile_flip"
+  --search models/reference --data "$FER2013_DIR" --tta "$TTA" --out "$OUT/profile_$TTA"
 # with the lineage's teacher again: the gate's paired drop vs teacher needs it
 $PY -m profiles.run "$INT8" --search models/reference --data "$FER2013_DIR" --profile profiles/tiago_pp_crowd.toml \
   --tta flip,none --out "$OUT/crowd"
-$PY -m export.release --report "$OUT/profile_flip/profile.json" --artifact "$NAME.int8" --out "$B"
+$PY -m export.release --report "$OUT/profile_$TTA/profile.json" --artifact "$NAME.int8@$TTA" --out "$B"
 $PY benchmarks/bench_robot.py --model "$B" --skip-latency --crop-policy --crop-detector yunet \
   --per-class "${PER_CLASS:-100}" --select-split val --against "$AGAINST" --out "docs/bench/robot_$TAG.md" \
   --json-out "docs/bench/robot_$TAG.json"
 read -r MARGIN SHIFT < <($PY -c "import json,sys; c=json.load(open(sys.argv[1]))['crop_policy']['against']['select']['chosen']; print(c['margin'], c['shift_y'])" "docs/bench/robot_$TAG.json")
-$PY -m export.release --report "$OUT/profile_flip/profile.json" --artifact "$NAME.int8" --out "$B" \
+$PY -m export.release --report "$OUT/profile_$TTA/profile.json" --artifact "$NAME.int8@$TTA" --out "$B" \
   --crop-margin "$MARGIN" --crop-shift "$SHIFT"
 set +e
 $PY benchmarks/release_rule.py --bundle "$B" --robot "docs/bench/robot_$TAG.json" --val-record "$STUDENT" \
-  --val-against "$REF.safetensors.artifact.json" --gate "$OUT/profile_flip/profile.json" \
+  --val-against "$REF.safetensors.artifact.json" --gate "$OUT/profile_$TTA/profile.json" \
   --gate "$OUT/crowd/profile.json" --md-out "docs/bench/release_rule_$TAG.md" \
   --json-out "docs/bench/release_rule_$TAG.json" $([ "${PROMOTE:-1}" = 1 ] && echo --promote)
 RULE=$?
 set -e
 [ $RULE -le 1 ] || exit $RULE
-$PY benchmarks/bench_paired.py --data "$FER2013_DIR" --candidate "$B@flip" --ref "models/release/$PREV@flip" \
+$PY benchmarks/bench_paired.py --data "$FER2013_DIR" --candidate "$B@$TTA" --ref "models/release/$PREV@flip" \
   --ref models/reference/teachers3.fer2013.ensemble.json@flip --ref models/release/fer2013_w48p30@flip \
+  $(for r in ${REFS:-}; do printf -- '--ref %s ' "$r"; done) \
   --json-out "docs/bench/paired_$TAG.json" --md-out "docs/bench/paired_$TAG.md"
 $PY -m profiles.evaluate "$B" --data "$FER2013_DIR" --tta auto,none | tee "$OUT/evaluate.txt"
 echo "release_candidate: rule $([ $RULE = 0 ] && echo holds || echo 'does not hold'); current -> $(readlink models/release/current)"
