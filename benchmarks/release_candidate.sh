@@ -14,7 +14,8 @@
 # 100) is bench_robot.py's --per-class: faces per emotion in the robot-crop benchmark, on the validation slice and on
 # the test faces; 1000 takes all of them (2,834 / 3,589). AGAINST must come from a run with the same PER_CLASS.
 # TTA (default flip) is the candidate's operating point: the first profile, the bundle, its gate and its paired tests
-# are taken in that mode (TTA=none: a bundle without TTA; the crowd profile measures flip and none either way).
+# are taken in that mode (TTA=none: a bundle without TTA, whose crowd gate is its none record; with flip the crowd
+# profile's gate may pass on either mode, as before; the crowd profile measures flip and none either way).
 # REFS adds paired references (space-separated PATH[@TTA]) to the fixed ones: current, the ensemble, fer2013_w48p30.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -54,7 +55,7 @@ $PY -m export.release --report "$OUT/profile_$TTA/profile.json" --artifact "$NAM
 set +e
 $PY benchmarks/release_rule.py --bundle "$B" --robot "docs/bench/robot_$TAG.json" --val-record "$STUDENT" \
   --val-against "$REF.safetensors.artifact.json" --gate "$OUT/profile_$TTA/profile.json" \
-  --gate "$OUT/crowd/profile.json" --md-out "docs/bench/release_rule_$TAG.md" \
+  --gate "$OUT/crowd/profile.json$([ "$TTA" = none ] && echo @none)" --md-out "docs/bench/release_rule_$TAG.md" \
   --json-out "docs/bench/release_rule_$TAG.json" $([ "${PROMOTE:-1}" = 1 ] && echo --promote)
 RULE=$?
 set -e
