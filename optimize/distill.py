@@ -5,7 +5,8 @@ verified by sha256, weights chosen on the validation slice) or another checkpoin
 and the FKD-style cache of teacher logits live in ``optimize/kd.py`` (pruning recovery uses them too): the cache is
 keyed on the 48-px source faces and the augmentation, so every student size reuses it; the teacher runs once per
 cached epoch and a student epoch costs what a plain student epoch costs. ``init_checkpoint`` starts the student
-from trained weights — e.g. the released pruned net, to distil the ensemble into it.
+from trained weights — e.g. the released pruned net, to distil the ensemble into it — at the checkpoint's input
+size or at ``[student] input_size`` (a smaller input is a compression axis: MACs scale with its square).
 
 ``python -m optimize.distill --config recipes/....toml --teacher T.safetensors --out artifacts/student``
 """
@@ -43,7 +44,10 @@ class DistillConfig:
     teacher: str = ""  # "" = the stage's input; else an ensemble card (*.ensemble.json) or a checkpoint
     merge: str = "prob"  # ensemble signal: "prob" (log of the weighted mean of softmax) | "logit" (weighted mean)
     extra_teachers: tuple[str, ...] = ()  # more teacher artifacts, equal weights (mean logits)
-    init_checkpoint: str = ""  # start the student from these weights (pruned nets replay); "" = fresh [student]
+    # start the student from these weights (pruned nets replay); "" = fresh [student]. With a checkpoint, [student]
+    # is not read except student.input_size: nonzero, the started net runs at that input size (its convs and global
+    # pool take any size; MACs scale with its square), 0 = the checkpoint's own
+    init_checkpoint: str = ""
     mode: str = "cached"  # "cached" | "online" | "none" (plain student, no teacher)
     temperature: float = 4.0
     alpha: float = 0.9
@@ -109,6 +113,11 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
         model, init_card = checkpoint.load_model(cfg.init_checkpoint)
         model.train()
         pre = Preprocess.from_dict(init_card["preprocessing"])
+        size = cfg.student.input_size
+        if size and (size, size) != pre.size:
+            log.info("distill: %s runs at %d x %d px (its checkpoint's input: %d x %d)", cfg.init_checkpoint, size,
+                     size, *pre.size)
+            pre = replace(pre, size=(size, size))
     else:
         model, init_card = cfg.student.build(), None
         pre = cfg.student.preprocess()
@@ -120,7 +129,7 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
             return card_for(cfg.student, m, pre, extra)
         keep = {k: v for k, v in init_card.items() if k in ("arch", "model_kwargs", "num_classes", "in_chans",
                                                           "preprocessing", "labels", checkpoint.PRUNING_KEY)}
-        return {**keep, "params": registry.count_params(m), "macs": registry.count_macs(m, (1, pre.channels,
+        return {**keep, "preprocessing": pre.to_dict(), "params": registry.count_params(m), "macs": registry.count_macs(m, (1, pre.channels,
                                                                                             *pre.size)),
                 "init_checkpoint": cfg.init_checkpoint, **extra}
 

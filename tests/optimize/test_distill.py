@@ -361,6 +361,33 @@ def test_one_cache_serves_students_of_every_input_size(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_an_init_checkpoint_runs_at_the_students_input_size_when_one_is_set(tmp_path: Path) -> None:
+    """[student] input_size resizes a started net's input (0 keeps the checkpoint's own); the record, its MACs and
+    the saved card all carry the size the student was trained at, so export and the robot feed it that size."""
+    from ferry import synthetic
+    from ferry.splits import DataConfig
+    from optimize.distill import DistillConfig, distill
+    from optimize.teacher import ModelConfig
+
+    root = synthetic.generate(tmp_path / "embedded", train_per_class=10, test_per_class=3)
+    t = _teacher(tmp_path)
+    out = {}
+    for size in (0, 40):
+        cfg = DistillConfig(name=f"s{size}", init_checkpoint=str(t.path), cache_dir=str(tmp_path / "cache"),
+                            student=ModelConfig(arch="fer_vgg", input_size=size),
+                            data=DataConfig(source=str(root), val_fraction=0.2),
+                            loop=trainer.LoopConfig(epochs=1, batch_size=16, threads=1))
+        out[size] = distill(t, cfg, tmp_path / f"out{size}")
+    assert out[0].preprocessing["size"] == [48, 48] and out[40].preprocessing["size"] == [40, 40]
+    _, card = checkpoint.load_model(out[40].path)
+    assert card["preprocessing"]["size"] == [40, 40]
+    macs48 = registry.count_macs(checkpoint.load_model(t.path)[0], (1, 1, 48, 48))
+    assert out[0].metrics["macs"] == macs48
+    assert out[40].metrics["macs"] == registry.count_macs(checkpoint.load_model(t.path)[0], (1, 1, 40, 40)) < macs48
+    assert out[0].metrics["cache"]["roots"] == out[40].metrics["cache"]["roots"]  # one cache for both sizes
+
+
+@pytest.mark.slow
 def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_dir: Path,
                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """models/reference/logits is the context recipes' teacher cache: every committed file verifies against the
