@@ -31,7 +31,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ferry import deadline as stop_by
-from ferry.hostinfo import bf16_pays, isa
+from ferry.hostinfo import CpuClock, bf16_pays, isa
 from ferry.io import atomic_path, folder_lock
 from ferry_robot import tta as tta_mod
 from ferry_robot.preprocess import Preprocess
@@ -600,6 +600,7 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
         shard = order[rank::world]
         net.train()
         t0, seen, loss_sum, correct = time.time(), 0, 0.0, 0
+        clock = CpuClock(sorted(os.sched_getaffinity(0)))  # others' load on our CPUs: host noise vs code
         bar = tqdm(range(steps_per_epoch), desc=f"{desc} {epoch + 1}/{cfg.epochs}", unit="step",
                    disable=rank != 0, leave=False)
         for i in bar:
@@ -635,12 +636,14 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
                             ips=f"{seen * world / (time.time() - t0):.0f}", lr=f"{lr:.1e}")
         bar.close()
         train_time = time.time() - t0
+        others = clock.others()
         state.epoch += 1
         if rank == 0:
             val_logits = predict_logits(model, val_images, pre, tta=cfg.val_tta)
             val_acc = float((val_logits.argmax(1) == val_labels).mean()) if len(val_labels) else 0.0
             row = {"epoch": state.epoch, "train_loss": loss_sum / max(seen, 1), "train_acc": correct / max(seen, 1),
-                   "val_acc": val_acc, "lr": lr, "epoch_s": train_time, "img_per_s": seen * world / train_time}
+                   "val_acc": val_acc, "lr": lr, "epoch_s": train_time, "img_per_s": seen * world / train_time,
+                   "others_cpus": None if others is None else round(others, 3)}
             state.history.append(row)
             improved = val_acc > state.best_acc
             if improved:
@@ -655,9 +658,10 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
                 on_best(model, state)
             save_resume(resume_path, model, opt, state,
                         {"fingerprint": fingerprint, **({"stage": stage} if stage else {})})
-            log.info("%s epoch %d/%d: loss %.4f train_acc %.4f val_acc %.4f (best %.4f @ %d) %.0f img/s %.0fs",
-                     desc, state.epoch, cfg.epochs, row["train_loss"], row["train_acc"], val_acc, state.best_acc,
-                     state.best_epoch, row["img_per_s"], train_time)
+            log.info("%s epoch %d/%d: loss %.4f train_acc %.4f val_acc %.4f (best %.4f @ %d) %.0f img/s %.0fs; "
+                     "others' load on these CPUs %s", desc, state.epoch, cfg.epochs, row["train_loss"],
+                     row["train_acc"], val_acc, state.best_acc, state.best_epoch, row["img_per_s"], train_time,
+                     "unknown" if others is None else f"{others:.2f}")
         if world > 1:  # share rank 0's bookkeeping so every rank stops together
             box = [state.__dict__ if rank == 0 else None]
             dist.broadcast_object_list(box, src=0)

@@ -48,6 +48,8 @@ def test_resume_continues_from_the_last_epoch_and_matches_an_uninterrupted_run(t
     resumed, st2 = _fit(tmp_path / "resumed", 3)
     assert st2.epoch == 3 and len(st2.history) == 3
     assert st2.history[0] == st1.history[0]
+    # each epoch says how much of its CPUs other processes took (host noise vs code), in CPUs' worth
+    assert all(r["others_cpus"] is None or 0.0 <= r["others_cpus"] <= os.cpu_count() for r in st_full.history)
     for (k, a), (_, b) in zip(full.state_dict().items(), resumed.state_dict().items()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
 
