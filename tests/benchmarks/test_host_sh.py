@@ -4,7 +4,7 @@ import subprocess
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-SCRIPTS = ("bench_front.sh", "release_candidate.sh")
+SCRIPTS = ("bench_front.sh", "release_candidate.sh", "fast_candidate.sh")
 
 
 def test_host_txt_names_the_cpu_its_isa_flags_and_the_date(tmp_path):
@@ -38,4 +38,21 @@ def test_release_candidate_names_the_missing_run_and_writes_nothing(tmp_path):
     r = subprocess.run(["bash", "benchmarks/release_candidate.sh"], cwd=REPO, env=env, capture_output=True, text=True)
     assert r.returncode == 2
     assert "no_run/int8/x.int8.onnx does not exist" in r.stderr and "nox -s distill" in r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_fast_candidate_names_the_missing_run_or_side_bundle_and_writes_nothing(tmp_path):
+    env = {"PATH": "/usr/bin:/bin", "FER2013_DIR": str(tmp_path), "RUN": str(tmp_path / "no_run"), "NAME": "x",
+           "BUNDLE": "fer2013_x", "AGAINST": str(tmp_path / "a.json"), "OUT": str(tmp_path / "out")}
+    r = subprocess.run(["bash", "benchmarks/fast_candidate.sh"], cwd=REPO, env=env, capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "no_run/int8/x.int8.onnx does not exist" in r.stderr and "nox -s distill" in r.stderr
+    run = tmp_path / "run"
+    for f in ("int8/x.int8.onnx", "onnx/x.onnx"):
+        (run / f).parent.mkdir(parents=True, exist_ok=True)
+        (run / f).write_bytes(b"")
+    (tmp_path / "a.json").write_text("{}")
+    env.update(RUN=str(run), SIDE=str(tmp_path / "no_bundle"))
+    r = subprocess.run(["bash", "benchmarks/fast_candidate.sh"], cwd=REPO, env=env, capture_output=True, text=True)
+    assert r.returncode == 2 and "no_bundle does not exist" in r.stderr
     assert not (tmp_path / "out").exists()
