@@ -129,9 +129,9 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
             return card_for(cfg.student, m, pre, extra)
         keep = {k: v for k, v in init_card.items() if k in ("arch", "model_kwargs", "num_classes", "in_chans",
                                                           "preprocessing", "labels", checkpoint.PRUNING_KEY)}
-        return {**keep, "preprocessing": pre.to_dict(), "params": registry.count_params(m), "macs": registry.count_macs(m, (1, pre.channels,
-                                                                                            *pre.size)),
-                "init_checkpoint": cfg.init_checkpoint, **extra}
+        return {**keep, "preprocessing": pre.to_dict(), "params": registry.count_params(m),
+                "macs": registry.count_macs(m, (1, pre.channels, *pre.size)), "init_checkpoint": cfg.init_checkpoint,
+                **extra}
 
     loss_fn = params_fn = None
     t_cache = 0.0

@@ -600,7 +600,8 @@ def _fit(model, train_images, train_labels, val_images, val_labels, pre, cfg, au
         shard = order[rank::world]
         net.train()
         t0, seen, loss_sum, correct = time.time(), 0, 0.0, 0
-        clock = CpuClock(sorted(os.sched_getaffinity(0)))  # others' load on our CPUs: host noise vs code
+        # others' load on our CPUs (all CPUs where affinity is unknown): host noise vs code
+        clock = CpuClock(sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None)
         bar = tqdm(range(steps_per_epoch), desc=f"{desc} {epoch + 1}/{cfg.epochs}", unit="step",
                    disable=rank != 0, leave=False)
         for i in bar:
