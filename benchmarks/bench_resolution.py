@@ -165,9 +165,10 @@ def main(argv: list[str] | None = None) -> int:
     stem.parent.mkdir(parents=True, exist_ok=True)
     stem.with_suffix(".json").write_text(json.dumps(out, indent=1) + "\n")
     h = out["host"]
+    share = "unknown" if h["others_share"] is None else f"{h['others_share']:.2f}"
     md = [f"# Input resolution, no retraining: `{ckpt.name}`", "",
           f"Host: {h['cpu']} ({h['cpu_id']}), ISA {' '.join(h['isa'])}, cores {h['cores']}, {h['date']}; "
-          f"others' share of the pinned cores {h['others_share']:.2f}. int8 QDQ ({target}), batch 1, model only, "
+          f"others' share of the pinned cores {share}. int8 QDQ ({target}), batch 1, model only, "
           f"{args.rounds} interleaved rounds x {args.runs} runs. Validation n = {rows[0]['n_val']}, no TTA.", "",
           "| input | MACs | val torch fp32 | val int8 | int8 p50 / p95 ms | p95 / first size's (median over rounds) |",
           "|---|---|---|---|---|---|"]
