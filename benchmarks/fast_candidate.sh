@@ -31,18 +31,13 @@ for f in "$INT8" "$RUN/onnx/$NAME.onnx" "$AGAINST" ${SIDE:-}; do
 done
 mkdir -p "$OUT"
 source benchmarks/host.sh
+source benchmarks/chain.sh
 host_txt "$OUT/host.txt"
 
 # the teacher its lineage names (a committed reference) is found under --search: the gate's paired drop needs it
 $PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" ${SIDE:-} --search models/reference --data "$FER2013_DIR" \
   --profile profiles/tiago_pp_crowd.toml --tta none --rounds 20 --out "$OUT/profile"
-$PY -m export.release --report "$OUT/profile/profile.json" --artifact "$NAME.int8@none" --out "$B"
-$PY benchmarks/bench_robot.py --model "$B" --skip-latency --crop-policy --crop-detector yunet \
-  --per-class "${PER_CLASS:-1000}" --select-split val --against "$AGAINST" --out "docs/bench/robot_$TAG.md" \
-  --json-out "docs/bench/robot_$TAG.json"
-read -r MARGIN SHIFT < <($PY -c "import json,sys; c=json.load(open(sys.argv[1]))['crop_policy']['against']['select']['chosen']; print(c['margin'], c['shift_y'])" "docs/bench/robot_$TAG.json")
-$PY -m export.release --report "$OUT/profile/profile.json" --artifact "$NAME.int8@none" --out "$B" \
-  --crop-margin "$MARGIN" --crop-shift "$SHIFT"
+bundle_at_chosen_crop "$OUT/profile/profile.json" "$NAME.int8@none" "$B" "$TAG" "${PER_CLASS:-1000}" "$AGAINST"
 $PY -m profiles.evaluate "$B" --data "$FER2013_DIR" --tta auto,none | tee "$OUT/evaluate.txt"
 $PY benchmarks/bench_paired.py --data "$FER2013_DIR" --candidate "$B@none" \
   --ref models/reference/teachers3.fer2013.ensemble.json@flip \

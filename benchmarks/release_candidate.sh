@@ -37,6 +37,7 @@ done
 PREV=$(readlink models/release/current)
 mkdir -p "$OUT"
 source benchmarks/host.sh
+source benchmarks/chain.sh
 host_txt "$OUT/host.txt"
 
 # the teacher its lineage names (a committed reference) is found under --search and measured beside it
@@ -45,13 +46,7 @@ $PY -m profiles.run "$INT8" "$RUN/onnx/$NAME.onnx" \
 # with the lineage's teacher again: the gate's paired drop vs teacher needs it
 $PY -m profiles.run "$INT8" --search models/reference --data "$FER2013_DIR" --profile profiles/tiago_pp_crowd.toml \
   --tta flip,none --out "$OUT/crowd"
-$PY -m export.release --report "$OUT/profile_$TTA/profile.json" --artifact "$NAME.int8@$TTA" --out "$B"
-$PY benchmarks/bench_robot.py --model "$B" --skip-latency --crop-policy --crop-detector yunet \
-  --per-class "${PER_CLASS:-100}" --select-split val --against "$AGAINST" --out "docs/bench/robot_$TAG.md" \
-  --json-out "docs/bench/robot_$TAG.json"
-read -r MARGIN SHIFT < <($PY -c "import json,sys; c=json.load(open(sys.argv[1]))['crop_policy']['against']['select']['chosen']; print(c['margin'], c['shift_y'])" "docs/bench/robot_$TAG.json")
-$PY -m export.release --report "$OUT/profile_$TTA/profile.json" --artifact "$NAME.int8@$TTA" --out "$B" \
-  --crop-margin "$MARGIN" --crop-shift "$SHIFT"
+bundle_at_chosen_crop "$OUT/profile_$TTA/profile.json" "$NAME.int8@$TTA" "$B" "$TAG" "${PER_CLASS:-100}" "$AGAINST"
 set +e
 $PY benchmarks/release_rule.py --bundle "$B" --robot "docs/bench/robot_$TAG.json" --val-record "$STUDENT" \
   --val-against "$REF.safetensors.artifact.json" --gate "$OUT/profile_$TTA/profile.json" \

@@ -56,3 +56,25 @@ def test_fast_candidate_names_the_missing_run_or_side_bundle_and_writes_nothing(
     r = subprocess.run(["bash", "benchmarks/fast_candidate.sh"], cwd=REPO, env=env, capture_output=True, text=True)
     assert r.returncode == 2 and "no_bundle does not exist" in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_both_release_chains_bundle_at_the_crop_policy_the_validation_faces_chose(tmp_path):
+    """chain.sh's bundle_at_chosen_crop: bundle, robot-crop benchmark, then the bundle rewritten at the policy read
+    from that benchmark's JSON — the steps release_candidate.sh and fast_candidate.sh share (run with a stub $PY)."""
+    log = tmp_path / "calls.txt"
+    stub = tmp_path / "py"
+    stub.write_text('#!/bin/bash\necho "$*" >> "$LOG"\n[ "$1" = -c ] && echo "-0.05 0.1"\nexit 0\n')
+    stub.chmod(0o755)
+    for name in ("release_candidate.sh", "fast_candidate.sh"):
+        assert "source benchmarks/chain.sh" in (REPO / "benchmarks" / name).read_text(), name
+        assert "bundle_at_chosen_crop " in (REPO / "benchmarks" / name).read_text(), name
+    subprocess.run(["bash", "-c", f'source {REPO}/benchmarks/chain.sh && '
+                    'bundle_at_chosen_crop rep.json "m.int8@none" out/B t 1000 a.json'], cwd=tmp_path, check=True,
+                   env={"PATH": "/usr/bin:/bin", "PY": str(stub), "LOG": str(log)})
+    calls = log.read_text().splitlines()
+    assert calls[0] == "-m export.release --report rep.json --artifact m.int8@none --out out/B"
+    assert calls[1].startswith("benchmarks/bench_robot.py --model out/B ") and "--per-class 1000" in calls[1]
+    assert "--against a.json" in calls[1] and "--json-out docs/bench/robot_t.json" in calls[1]
+    assert calls[2].startswith("-c ") and calls[2].endswith("docs/bench/robot_t.json")
+    assert calls[3] == ("-m export.release --report rep.json --artifact m.int8@none --out out/B "
+                        "--crop-margin -0.05 --crop-shift 0.1")
