@@ -28,8 +28,8 @@ from models import checkpoint, registry
 from models import ensemble as ensemble_card
 from models.artifact import Artifact
 from optimize import augment, trainer
-from optimize.kd import (MERGES, RUNNERS, TEACHER_TTA, CacheMismatch, LogitCache, TeacherError, TeacherSignal,
-                         online_loss_fn)
+from optimize.kd import (MERGES, RUNNERS, TEACHER_TTA, CacheMismatch, LogitCache, Shifted, TeacherError,
+                         TeacherSignal, online_loss_fn)
 from optimize.teacher import ModelConfig, card_for, evaluate_split, reported_tta, summary_json
 from optimize.trainer import ResumeError
 
@@ -54,6 +54,9 @@ class DistillConfig:
     teacher_tta: str = ""  # views per augmented face: "none" | "flip" | "tencrop"; "" = a card's own, else none
     cache_dir: str = ""  # "" = $FERRY_CACHE_DIR/logits (default ~/.cache/ferry/logits)
     cache_epochs: int = 0  # augmentations cached; 0 = loop.epochs (cycled when fewer)
+    # KD epoch e reads cached epoch (cache_first + e) mod cache_epochs: a student started from a checkpoint that was
+    # distilled over cached epochs 0..k-1 reads the k-th and later first (0 = from the first)
+    cache_first: int = 0
     cache_runner: str = "torch"  # "torch" (bf16 with loop.bf16) | "onnx" (fp32 ONNX Runtime: fastest without AMX)
     data: DataConfig = field(default_factory=DataConfig)
     loop: trainer.LoopConfig = field(default_factory=lambda: trainer.LoopConfig(label_smoothing=0.0))
@@ -76,6 +79,11 @@ class DistillConfig:
             errs.append(f"cache_runner must be one of {list(RUNNERS)}, got {self.cache_runner!r}")
         if self.cache_epochs < 0:
             errs.append(f"cache_epochs must be >= 0, got {self.cache_epochs}")
+        if self.cache_first < 0:
+            errs.append(f"cache_first must be >= 0, got {self.cache_first}")
+        elif self.cache_first and self.cache_first >= (self.cache_epochs or self.loop.epochs):
+            errs.append(f"cache_first must be below the cached epochs ({self.cache_epochs or self.loop.epochs}), "
+                        f"got {self.cache_first}: raise cache_epochs to cache the epochs it should start at")
         if self.teacher and self.extra_teachers:
             errs.append("give either teacher (a card or checkpoint) or extra_teachers, not both")
         if errs:
@@ -144,7 +152,9 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
                                  str(trainer.resolve_device(cfg.loop.device)))
         t_cache = time.time() - t0
         cache_info = cache.describe()
-        loss_fn, params_fn = cache.loss_fn(cfg.temperature, cfg.alpha), cache.params
+        read = Shifted(cache, cfg.cache_first) if cfg.cache_first else cache
+        cache_info = {**cache_info, "first": cfg.cache_first}
+        loss_fn, params_fn = read.loss_fn(cfg.temperature, cfg.alpha), read.params
     elif cfg.mode == "online":
         loss_fn = online_loss_fn(signal, source.train_x, cfg.temperature, cfg.alpha, cfg.loop.bf16)
     best_tmp = out_dir / "work" / "best.safetensors"

@@ -439,6 +439,22 @@ class LogitCache:
         return fn
 
 
+
+class Shifted:
+    """A LogitCache seen ``offset`` epochs on: the trainer's epoch e reads cached epoch e + offset (cycled over the
+    cache's epochs). A pruning recovery step k trains on other augmentations than step k - 1, and a student started
+    from a checkpoint that was distilled over cached epochs 0..k-1 reads the epochs it has not seen first."""
+
+    def __init__(self, cache: LogitCache, offset: int):
+        self.cache, self.offset = cache, offset
+
+    def params(self, epoch: int) -> torch.Tensor:
+        return self.cache.params(epoch + self.offset)
+
+    def loss_fn(self, temperature: float, alpha: float) -> trainer.LossFn:
+        base = self.cache.loss_fn(temperature, alpha)
+        return lambda logits, y, idx, ep, p: base(logits, y, idx, ep + self.offset, p)
+
 def online_loss_fn(signal: TeacherSignal, source: np.ndarray, temperature: float, alpha: float,
                    bf16: bool = False) -> trainer.LossFn:
     """KD with the teacher run on every batch (the baseline the cache is measured against)."""

@@ -38,7 +38,7 @@ from models import checkpoint, registry
 from models.artifact import Artifact
 from models.checkpoint import PRUNING_FORMAT, PRUNING_KEY, history_json, layer_widths
 from optimize import augment, trainer
-from optimize.kd import RUNNERS, TEACHER_TTA
+from optimize.kd import RUNNERS, TEACHER_TTA, Shifted
 from optimize.trainer import ResumeError
 from ferry import stats
 
@@ -213,21 +213,6 @@ def _logit_cache(teacher: Artifact | Any, source: Prepared, cfg: PruneConfig) ->
                             str(trainer.resolve_device(cfg.loop.device)))
 
 
-class _Shifted:
-    """A LogitCache seen from recovery step k: fit's epoch e reads cached epoch e + offset (so every step trains
-    on other augmentations when the cache holds enough epochs; the cache cycles otherwise)."""
-
-    def __init__(self, cache: Any, offset: int):
-        self.cache, self.offset = cache, offset
-
-    def params(self, epoch: int) -> torch.Tensor:
-        return self.cache.params(epoch + self.offset)
-
-    def loss_fn(self, temperature: float, alpha: float) -> trainer.LossFn:
-        base = self.cache.loss_fn(temperature, alpha)
-        return lambda logits, y, idx, ep, p: base(logits, y, idx, ep + self.offset, p)
-
-
 def _agreement(parent_logits: np.ndarray, logits: np.ndarray, y: np.ndarray) -> dict[str, Any]:
     a, b = parent_logits.argmax(1), logits.argmax(1)
     return {"top1_agreement": float((a == b).mean()), "n": int(len(y)),
@@ -298,7 +283,7 @@ def prune(src: Artifact, cfg: PruneConfig, out_dir: str | Path, *, teacher: Any 
         if cfg.recovery_epochs > 0:
             fp = {"config": asdict(cfg), "step": k, "src": src.sha256, "data": data.content_hash,
                   "widths": row["widths"]}
-            step_kd = _Shifted(kd, (k - 1) * cfg.recovery_epochs) if kd is not None else None
+            step_kd = Shifted(kd, (k - 1) * cfg.recovery_epochs) if kd is not None else None
             st = _recover(model, data, pre, cfg, work / f"recover{k}", step_kd, fp, f"prune {k}/{cfg.steps}")
             row.update(val_acc=st.best_acc, best_epoch=st.best_epoch, history=st.history)
         else:

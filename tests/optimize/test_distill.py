@@ -360,6 +360,38 @@ def test_one_cache_serves_students_of_every_input_size(tmp_path: Path) -> None:
     assert runs[1].preprocessing["size"] == [64, 64]
 
 
+
+def test_cache_first_starts_the_kd_epochs_at_that_cached_epoch(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """[distill] cache_first = k: KD epoch e reads cached epoch (k + e) mod cache_epochs, so a student started from a
+    checkpoint distilled over cached epochs 0..k-1 sees the fresh ones first; the record says where it started."""
+    from ferry import synthetic
+    from ferry.splits import DataConfig
+    from optimize.distill import DistillConfig, distill
+    from optimize.teacher import ModelConfig
+
+    root = synthetic.generate(tmp_path / "embedded", train_per_class=10, test_per_class=3)
+    t = _teacher(tmp_path)
+    read: list[int] = []
+    get = LogitCache._get
+
+    def spy(self: LogitCache, epoch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        e = epoch % self.epochs
+        if not read or read[-1] != e:
+            read.append(e)
+        return get(self, epoch)
+
+    monkeypatch.setattr(LogitCache, "_get", spy)
+    cfg = DistillConfig(name="s", student=ModelConfig(arch="fer_vgg", model_kwargs={"widths": [4, 8], "depth": 1}),
+                        cache_dir=str(tmp_path / "cache"), cache_epochs=3, cache_first=2,
+                        data=DataConfig(source=str(root), val_fraction=0.2),
+                        loop=trainer.LoopConfig(epochs=2, batch_size=16, threads=1))
+    art = distill(t, cfg, tmp_path / "out")
+    assert read == [2, 0]  # epochs 0 and 1 of the run: cached epochs 2, then 0 (cycled)
+    assert art.metrics["cache"]["first"] == 2 and art.metrics["cache"]["epochs"] == 3
+    assert len(list((tmp_path / "cache").glob("members/*/epoch_*.safetensors"))) == 3
+    with pytest.raises(ValueError, match="cache_first must be below the cached epochs"):
+        DistillConfig(cache_epochs=3, cache_first=3)
+
 @pytest.mark.slow
 def test_an_init_checkpoint_runs_at_the_students_input_size_when_one_is_set(tmp_path: Path) -> None:
     """[student] input_size resizes a started net's input (0 keeps the checkpoint's own); the record, its MACs and
