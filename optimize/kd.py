@@ -439,7 +439,6 @@ class LogitCache:
         return fn
 
 
-
 class Shifted:
     """A LogitCache seen ``offset`` epochs on: the trainer's epoch e reads cached epoch e + offset (cycled over the
     cache's epochs). A pruning recovery step k trains on other augmentations than step k - 1, and a student started
@@ -454,6 +453,7 @@ class Shifted:
     def loss_fn(self, temperature: float, alpha: float) -> trainer.LossFn:
         base = self.cache.loss_fn(temperature, alpha)
         return lambda logits, y, idx, ep, p: base(logits, y, idx, ep + self.offset, p)
+
 
 def online_loss_fn(signal: TeacherSignal, source: np.ndarray, temperature: float, alpha: float,
                    bf16: bool = False) -> trainer.LossFn:
