@@ -360,8 +360,8 @@ def test_one_cache_serves_students_of_every_input_size(tmp_path: Path) -> None:
     assert runs[1].preprocessing["size"] == [64, 64]
 
 
-
-def test_cache_first_starts_the_kd_epochs_at_that_cached_epoch(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cache_first_starts_the_kd_epochs_at_that_cached_epoch(tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
     """[distill] cache_first = k: KD epoch e reads cached epoch (k + e) mod cache_epochs, so a student started from a
     checkpoint distilled over cached epochs 0..k-1 sees the fresh ones first; the record says where it started."""
     from ferry import synthetic
@@ -391,6 +391,7 @@ def test_cache_first_starts_the_kd_epochs_at_that_cached_epoch(tmp_path: Path, m
     assert len(list((tmp_path / "cache").glob("members/*/epoch_*.safetensors"))) == 3
     with pytest.raises(ValueError, match="cache_first must be below the cached epochs"):
         DistillConfig(cache_epochs=3, cache_first=3)
+
 
 @pytest.mark.slow
 def test_an_init_checkpoint_runs_at_the_students_input_size_when_one_is_set(tmp_path: Path) -> None:
@@ -434,7 +435,7 @@ def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_di
     names = ("fer2013_ens_context", "fer2013_ens_context_long", "fer2013_ens_context_fast",
              "fer2013_ens_context_prunekd", "fer2013_ens_context_resnet", "fer2013_ens_context_w48p20",
              "fer2013_ens_context60_fast", "fer2013_ens_context60_fast_kd",
-             "fer2013_ens_context60_fast90_kd")  # every student of this teacher reads it
+             "fer2013_ens_context60_fast90_kd", "fer2013_ens_context60_fast90_kd_fresh")  # every student of it
     recipes = [pipeline.load_recipe(REPO / "recipes" / f"{n}.toml").with_data(str(fer2013_dir)) for n in names]
     d = recipes[1].distill
     for r in recipes:  # one cache for the release chain: same faces, augmentation, seed, teacher, TTA and runner
@@ -444,11 +445,12 @@ def test_committed_teacher_logits_verify_as_the_context_recipes_cache(fer2013_di
             == (d.data, d.aug, d.loop.seed, d.teacher_tta, d.cache_runner)
     assert all(r.prune.cache_dir == "models/reference/logits" for r in recipes if "prune" in r.stages)
     signal = TeacherSignal.from_card(recipes[1].teacher_checkpoint, d.teacher_tta, d.merge)
-    cache = LogitCache.open(signal, prepare_source(d.data).train_x, d.aug, d.loop.seed, d.cache_epochs,
+    epochs = max(r.distill.cache_epochs for r in recipes)  # the most any of them reads (the fresh-views recipe's 40)
+    cache = LogitCache.open(signal, prepare_source(d.data).train_x, d.aug, d.loop.seed, epochs,
                             Path(d.cache_dir), d.cache_runner, d.loop.bf16)
     assert {f.parent.name for f in files} <= {Path(r).name for r in cache.roots}  # no stale member folder
     missing = cache.missing(remove=False)
-    assert len(signal.members) * d.cache_epochs - len(missing) == len(files)  # every committed file verifies
+    assert len(signal.members) * epochs - len(missing) == len(files)  # every committed file verifies
     assert all((REPO / f).is_file() for f in files)  # the check removed nothing
     members = {Path(r).name: m for r, m in zip(cache.roots, signal.members)}
     for f in files:  # each file's lineage: its record names the member that made it and hashes the file
