@@ -151,9 +151,8 @@ def distill(src: Artifact | str | None, cfg: DistillConfig, out_dir: Path, prepa
                                  default_cache_dir(cfg), cfg.cache_runner, cfg.loop.bf16, cfg.loop.threads,
                                  str(trainer.resolve_device(cfg.loop.device)))
         t_cache = time.time() - t0
-        cache_info = cache.describe()
-        read = Shifted(cache, cfg.cache_first) if cfg.cache_first else cache
-        cache_info = {**cache_info, "first": cfg.cache_first}
+        cache_info = {**cache.describe(), "first": cfg.cache_first}
+        read = Shifted(cache, cfg.cache_first)  # offset 0 reads the cache as it is
         loss_fn, params_fn = read.loss_fn(cfg.temperature, cfg.alpha), read.params
     elif cfg.mode == "online":
         loss_fn = online_loss_fn(signal, source.train_x, cfg.temperature, cfg.alpha, cfg.loop.bf16)
